@@ -1,0 +1,34 @@
+# Two entry points (see README): `make serve` runs the service, `make test` runs the test suite.
+# Each creates or refreshes the virtualenv in .venv from pyproject.toml.
+PYTHON ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: serve demo test lint bench venv clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[dev,load]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+serve: $(STAMP)
+	$(BIN)/planner serve --host 127.0.0.1 --port 8000
+
+demo: $(STAMP)
+	$(BIN)/planner demo
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+bench: $(STAMP)
+	$(BIN)/python bench/solver.py
+
+clean:
+	rm -rf $(VENV) *.egg-info

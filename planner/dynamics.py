@@ -1,0 +1,61 @@
+"""Linear dynamics and their exact zero-order-hold discretization.
+
+State = position then velocity (nx = 2*dim); control = acceleration (nu = dim), held constant over a step.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import expm
+
+from planner.scenario import CWH, DoubleIntegrator, Scenario
+
+
+def continuous(dynamics: DoubleIntegrator | CWH) -> tuple[np.ndarray, np.ndarray]:
+    """Continuous-time (Ac: (nx, nx), Bc: (nx, nu)) with x' = Ac x + Bc u."""
+    dim = dynamics.spatial_dim
+    ac = np.zeros((2 * dim, 2 * dim))
+    ac[:dim, dim:] = np.eye(dim)
+    bc = np.vstack([np.zeros((dim, dim)), np.eye(dim)])
+    if isinstance(dynamics, CWH):
+        n = dynamics.mean_motion
+        ac[3, 0] = 3 * n**2  # x'' = 3n^2 x + 2n y' + u1
+        ac[3, 4] = 2 * n
+        ac[4, 3] = -2 * n  # y'' = -2n x' + u2
+        ac[5, 2] = -(n**2)  # z'' = -n^2 z + u3
+    return ac, bc
+
+
+def zoh(ac: np.ndarray, bc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ZOH discretization via the matrix exponential of the augmented system [[Ac, Bc], [0, 0]]."""
+    nx, nu = bc.shape
+    aug = np.zeros((nx + nu, nx + nu))
+    aug[:nx, :nx] = ac
+    aug[:nx, nx:] = bc
+    e = expm(aug * dt)
+    return e[:nx, :nx], e[:nx, nx:]
+
+
+def discrete(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """(A: (nx, nx), B: (nx, nu)) with x(t+1) = A x(t) + B u(t)."""
+    return zoh(*continuous(scenario.dynamics), scenario.dt)
+
+
+def rollout(a: np.ndarray, b: np.ndarray, x0: np.ndarray, controls: np.ndarray) -> np.ndarray:
+    """Propagate (N, nx) initial states under (N, T, nu) controls; returns states (N, T+1, nx)."""
+    n, t, _ = controls.shape
+    states = np.empty((n, t + 1, a.shape[0]))
+    states[:, 0] = x0
+    for k in range(t):
+        states[:, k + 1] = states[:, k] @ a.T + controls[:, k] @ b.T
+    return states
+
+
+def control_to_final(a: np.ndarray, b: np.ndarray, horizon: int) -> np.ndarray:
+    """G: (nx, T*nu), the map from stacked controls u(0..T-1) to their effect on x(T)."""
+    blocks = []
+    power = np.eye(a.shape[0])
+    for _ in range(horizon):
+        blocks.append(power @ b)
+        power = a @ power
+    return np.hstack(blocks[::-1])

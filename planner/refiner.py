@@ -1,0 +1,589 @@
+"""Sequential convex programming (SCP) for min-fuel swarm plans, each convex subproblem a QP solved by OSQP.
+
+Formulation (all in non-dimensional units, see `Scaling`):
+    minimize   sum |u| dt  +  M * (slacks)  +  (rho/2) |z - z_k|^2
+    subject to exact discrete dynamics, x(0) = start, x(T) = goal (+ terminal slack),
+               |u| <= u_max (u = u+ - u-, 0 <= u+-),
+               nu_ijt . (p_i(t) - p_j(t)) + s_ijt >= d     for candidate close pairs (i, j, t),
+               nu_imt . (p_i(t) - c_m)   + s_imt >= d_m    for candidate agent-obstacle pairs,
+with nu the unit vector between the two centers in the current iterate z_k. A half-space is an inner
+approximation of the keep-out ball, so a subproblem solution with zero slack is feasible for the true
+problem. The slacks are exact penalties (weight M), so an infeasible linearization still yields a step.
+The proximal term (rho) is the trust region; it vanishes at a fixed point, so a converged iterate is a
+KKT point of the nonconvex problem and, without collision rows, the LP optimum.
+
+Lifecycle (OSQP's own): the QP is set up once per problem with a fixed sparsity pattern; each SCP
+iteration only `update`s the collision-row values, their bounds and the linear cost, and OSQP reuses
+its primal and dual iterates as the warm start. The pattern is rebuilt only if a pair outside it comes
+close, which a generous candidate buffer makes rare.
+
+Stopping rules: converged when the step |z_{k+1} - z_k|_inf <= step_tol and the slacks are below
+slack_tol (both non-dimensional), or when the fuel stops changing (relative change <= fuel_tol) with
+slacks below slack_tol; max_iterations otherwise; a final solve at tight tolerance precedes finishing.
+
+Finishing makes the plan exactly feasible: controls are clipped to the bound, the states are re-rolled
+out with the exact dynamics, and a minimum-norm correction on the unsaturated controls lands x(T) on
+the goal. Collision rows carry a small relative margin so that these corrections cannot create overlap.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from enum import StrEnum
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from planner.dynamics import control_to_final, discrete, rollout
+from planner.guess import interpolation
+from planner.metrics import Metrics, evaluate, state_scale
+from planner.scenario import Scenario
+
+
+class SolverStatus(StrEnum):
+    CONVERGED = "converged"
+    MAX_ITERATIONS = "max_iterations"
+    TIME_LIMIT = "time_limit"
+    INFEASIBLE = "infeasible"
+    ERROR = "error"
+
+
+@dataclass(frozen=True)
+class RefinerSettings:
+    """SCP and OSQP settings; all tolerances are in non-dimensional units, so one set serves every family."""
+
+    max_iterations: int = 40
+    time_limit_s: float | None = None
+    prox_weight: float = 0.2  # rho: proximal (trust-region) weight
+    penalty: float = 1e3  # M: exact-penalty weight on slacks
+    step_tol: float = 2e-4
+    fuel_tol: float = 1e-6
+    slack_tol: float = 1e-6
+    eps_loose: float = 1e-3  # OSQP tolerance while the iterate still moves
+    eps_tight: float = 1e-5  # ... near convergence
+    eps_final: float = 1e-6  # ... for the final solve
+    switch_step: float = 1e-2  # step below which the tight tolerance is used
+    collision_margin: float = 1e-4  # relative margin added to required distances
+    candidate_buffer: float = 1.0  # pairs closer than (1 + buffer) * d in an iterate get rows
+    osqp_max_iter: int = 4000
+
+
+@dataclass
+class IterationRecord:
+    iteration: int
+    fuel: float
+    max_violation: float  # largest slack (non-dimensional), i.e. how far the linearization is from feasible
+    step: float  # |z_{k+1} - z_k|_inf, non-dimensional
+    osqp_iterations: int
+    osqp_status: str
+
+
+@dataclass
+class RefineResult:
+    """states: (N, T+1, nx); controls: (N, T, nu); timings in seconds."""
+
+    status: SolverStatus
+    states: np.ndarray
+    controls: np.ndarray
+    metrics: Metrics
+    iterations: int
+    osqp_iterations: int
+    history: list[IterationRecord]
+    timings: dict[str, float]
+    warm_started: bool
+    message: str = ""
+    setups: int = 1
+
+    def solver_report(self) -> dict:
+        """The JSON-ready solver section of a plan."""
+        return {
+            "status": self.status.value,
+            "iterations": self.iterations,
+            "osqp_iterations": self.osqp_iterations,
+            "setups": self.setups,
+            "solve_ms": self.timings["total_s"] * 1e3,
+            "timings_s": self.timings,
+            "warm_started": self.warm_started,
+            "message": self.message,
+            "history": [asdict(h) for h in self.history],
+        }
+
+
+@dataclass
+class Scaling:
+    """Non-dimensionalization: positions by L, velocities by V, controls by u_max (so |w| <= 1)."""
+
+    state: np.ndarray  # (nx,)
+    length: float
+    u_max: float
+
+    @classmethod
+    def of(cls, scenario: Scenario) -> Scaling:
+        s = state_scale(scenario)
+        return cls(state=s, length=float(s[0]), u_max=scenario.u_max)
+
+
+@dataclass
+class _Layout:
+    """Indices of the decision vector z = [per agent: X (T+1, nx), W+ (T, nu), W- (T, nu), S+ (nx), S- (nx)]
+    followed by one slack per collision/obstacle row."""
+
+    n: int
+    t: int
+    nx: int
+    nu: int
+    block: int = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.block = (self.t + 1) * self.nx + 2 * self.t * self.nu + 2 * self.nx
+
+    def x(self, i, t, k):
+        return i * self.block + t * self.nx + k
+
+    def wp(self, i, t, k):
+        return i * self.block + (self.t + 1) * self.nx + t * self.nu + k
+
+    def wm(self, i, t, k):
+        return self.wp(i, t, k) + self.t * self.nu
+
+    def sp(self, i, k):
+        return i * self.block + (self.t + 1) * self.nx + 2 * self.t * self.nu + k
+
+    def sm(self, i, k):
+        return self.sp(i, k) + self.nx
+
+    @property
+    def n_core(self) -> int:
+        return self.n * self.block
+
+
+class Refiner:
+    """SCP refiner for one scenario. Build once; call `refine` with any initial iterate."""
+
+    def __init__(self, scenario: Scenario, settings: RefinerSettings | None = None):
+        self.scenario = scenario
+        self.settings = settings or RefinerSettings()
+        self.a, self.b = discrete(scenario)
+        self.scaling = Scaling.of(scenario)
+        sc = self.scaling.state
+        self.a_s = self.a * sc[None, :] / sc[:, None]  # D^-1 A D
+        self.b_s = self.b * self.scaling.u_max / sc[:, None]  # D^-1 B u_max
+        self.lay = _Layout(scenario.n_agents, scenario.horizon, scenario.nx, scenario.nu)
+        self.d_agent = scenario.agent_separation / self.scaling.length
+        self.d_obs = scenario.obstacle_separation / self.scaling.length
+        self.obs_c = scenario.obstacle_centers / self.scaling.length
+        self._build_core()
+
+    # ---------- problem data ----------
+
+    def _build_core(self) -> None:
+        """Rows that never change: dynamics, boundary, bounds; the linear fuel cost."""
+        s, lay = self.scenario, self.lay
+        n, t, nx, nu = lay.n, lay.t, lay.nx, lay.nu
+        rows, cols, vals = [], [], []
+        r = 0
+        ii, tt, kk = np.meshgrid(np.arange(n), np.arange(t), np.arange(nx), indexing="ij")
+        dyn_rows = r + (ii * t * nx + tt * nx + kk).ravel()
+        # x(t+1) - A x(t) - B (w+ - w-) = 0
+        rows.append(dyn_rows)
+        cols.append(lay.x(ii, tt + 1, kk).ravel())
+        vals.append(np.ones(dyn_rows.size))
+        for j in range(nx):
+            coef = self.a_s[:, j]
+            mask = coef[kk.ravel()] != 0
+            rows.append(dyn_rows[mask])
+            cols.append(lay.x(ii, tt, j).ravel()[mask])
+            vals.append(-coef[kk.ravel()][mask])
+        for m in range(nu):
+            coef = self.b_s[:, m]
+            mask = coef[kk.ravel()] != 0
+            for sign, fn in ((-1.0, lay.wp), (1.0, lay.wm)):
+                rows.append(dyn_rows[mask])
+                cols.append(fn(ii, tt, m).ravel()[mask])
+                vals.append(sign * coef[kk.ravel()][mask])
+        r += n * t * nx
+        lo = [np.zeros(n * t * nx)]
+        hi = [np.zeros(n * t * nx)]
+        # boundary: x(0) = start, x(T) - s+ + s- = goal
+        i2, k2 = np.meshgrid(np.arange(n), np.arange(nx), indexing="ij")
+        start_s = (s.starts / self.scaling.state).ravel()
+        goal_s = (s.goals / self.scaling.state).ravel()
+        b0 = r + (i2 * nx + k2).ravel()
+        rows.append(b0)
+        cols.append(lay.x(i2, 0, k2).ravel())
+        vals.append(np.ones(b0.size))
+        r += n * nx
+        bt = r + (i2 * nx + k2).ravel()
+        for c, v in ((lay.x(i2, t, k2), 1.0), (lay.sp(i2, k2), -1.0), (lay.sm(i2, k2), 1.0)):
+            rows.append(bt)
+            cols.append(c.ravel())
+            vals.append(np.full(bt.size, v))
+        r += n * nx
+        lo += [start_s, goal_s]
+        hi += [start_s, goal_s]
+        # bounds: 0 <= w+- <= 1, s+- >= 0
+        i3, t3, m3 = np.meshgrid(np.arange(n), np.arange(t), np.arange(nu), indexing="ij")
+        bound_cols = np.concatenate(
+            [lay.wp(i3, t3, m3).ravel(), lay.wm(i3, t3, m3).ravel(), lay.sp(i2, k2).ravel(), lay.sm(i2, k2).ravel()]
+        )
+        nb = bound_cols.size
+        rows.append(r + np.arange(nb))
+        cols.append(bound_cols)
+        vals.append(np.ones(nb))
+        r += nb
+        n_w = 2 * n * t * nu
+        lo.append(np.zeros(nb))
+        hi.append(np.concatenate([np.ones(n_w), np.full(nb - n_w, np.inf)]))
+
+        self._core = (np.concatenate(rows), np.concatenate(cols), np.concatenate(vals))
+        self._core_rows = r
+        self._core_lo = np.concatenate(lo)
+        self._core_hi = np.concatenate(hi)
+
+        q = np.zeros(lay.n_core)
+        w_cols = np.concatenate([lay.wp(i3, t3, m3).ravel(), lay.wm(i3, t3, m3).ravel()])
+        q[w_cols] = 1.0  # fuel in units of u_max * dt
+        slack_cols = np.concatenate([lay.sp(i2, k2).ravel(), lay.sm(i2, k2).ravel()])
+        q[slack_cols] = self.settings.penalty
+        self._q_core = q
+        self._w_cols = w_cols
+        self._term_slack_cols = slack_cols
+
+    def _positions(self, z: np.ndarray) -> np.ndarray:
+        """(N, T+1, dim) scaled positions in z."""
+        lay = self.lay
+        x = z[: lay.n_core].reshape(lay.n, lay.block)[:, : (lay.t + 1) * lay.nx]
+        return x.reshape(lay.n, lay.t + 1, lay.nx)[:, :, : self.scenario.dim]
+
+    def _close_pairs(self, z: np.ndarray, factor: float) -> tuple[set, set]:
+        """Agent pairs (i, j, t) and agent-obstacle pairs (i, m, t), 0 < t < T, closer than factor * d."""
+        pos = self._positions(z)
+        pairs, obs = set(), set()
+        n = self.lay.n
+        if n > 1:
+            iu, ju = np.triu_indices(n, 1)
+            dist = np.linalg.norm(pos[iu] - pos[ju], axis=-1)[:, 1:-1]  # (P, T-1)
+            p_idx, t_idx = np.nonzero(dist < factor * self.d_agent)
+            pairs = {(int(iu[p]), int(ju[p]), int(t + 1)) for p, t in zip(p_idx, t_idx, strict=True)}
+        if self.scenario.n_obstacles:
+            diff = pos[:, None, 1:-1] - self.obs_c[None, :, None, :]
+            dist = np.linalg.norm(diff, axis=-1)  # (N, M, T-1)
+            i_idx, m_idx, t_idx = np.nonzero(dist < factor * self.d_obs[None, :, None])
+            obs = {(int(i), int(m), int(t + 1)) for i, m, t in zip(i_idx, m_idx, t_idx, strict=True)}
+        return pairs, obs
+
+    def _normals(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Unit normals (K, dim) of the candidate rows at iterate z, agent pairs then obstacles."""
+        pos = self._positions(z)
+        dim = self.scenario.dim
+        out = []
+        for kind, arr in (("pair", self._pairs), ("obs", self._obs)):
+            if len(arr) == 0:
+                out.append(np.zeros((0, dim)))
+                continue
+            i, j, t = arr.T
+            if kind == "pair":
+                diff = pos[i, t] - pos[j, t]
+                fallback = self.scenario.starts[i, :dim] - self.scenario.starts[j, :dim]
+            else:
+                diff = pos[i, t] - self.obs_c[j]
+                fallback = self.scenario.starts[i, :dim] / self.scaling.length - self.obs_c[j]
+            norm = np.linalg.norm(diff, axis=1)
+            small = norm < 1e-9
+            diff[small] = fallback[small] + 1e-6 * np.eye(dim)[np.arange(small.sum()) % dim]
+            out.append(diff / np.linalg.norm(diff, axis=1, keepdims=True))
+        return out[0], out[1]
+
+    def _setup(self, z: np.ndarray, y: np.ndarray | None) -> None:
+        """(Re)build the QP with the current candidate pattern and set up OSQP, warm-started at (z, y)."""
+        lay, dim = self.lay, self.scenario.dim
+        n_pairs, n_obs = len(self._pairs), len(self._obs)
+        k_rows = n_pairs + n_obs
+        n_var = lay.n_core + k_rows
+        rows, cols, vals = [self._core[0]], [self._core[1]], [self._core[2]]
+        r0 = self._core_rows
+        # collision rows: one entry per position component of each agent, plus the slack
+        coll_r, coll_c = [], []
+        if n_pairs:
+            i, j, t = self._pairs.T
+            for k in range(dim):
+                coll_r += [np.arange(n_pairs), np.arange(n_pairs)]
+                coll_c += [lay.x(i, t, k), lay.x(j, t, k)]
+        if n_obs:
+            i, m, t = self._obs.T
+            for k in range(dim):
+                coll_r.append(n_pairs + np.arange(n_obs))
+                coll_c.append(lay.x(i, t, k))
+        coll_r.append(np.arange(k_rows))
+        coll_c.append(lay.n_core + np.arange(k_rows))
+        coll_r = np.concatenate(coll_r).astype(int)
+        coll_c = np.concatenate(coll_c).astype(int)
+        n_coll_entries = coll_r.size
+        # slack bound rows s >= 0
+        rows += [r0 + coll_r, r0 + k_rows + np.arange(k_rows)]
+        cols += [coll_c, lay.n_core + np.arange(k_rows)]
+        vals += [np.ones(n_coll_entries), np.ones(k_rows)]
+        all_r = np.concatenate(rows)
+        all_c = np.concatenate(cols)
+        n_rows = r0 + 2 * k_rows
+        # Unique ids as data, so that the CSC order of every entry is known (explicit zeros survive).
+        ids = np.arange(all_r.size, dtype=float) + 1.0
+        a_csc = sp.csc_matrix((ids, (all_r, all_c)), shape=(n_rows, n_var))
+        order = a_csc.data.astype(np.int64) - 1  # CSC position -> entry id
+        position = np.empty_like(order)
+        position[order] = np.arange(order.size)  # entry id -> CSC position
+        self._entry_vals = np.concatenate(vals + [])
+        self._coll_pos = position[self._core[0].size : self._core[0].size + n_coll_entries]
+        self._coll_r, self._coll_c = coll_r, coll_c
+        self._a_csc = a_csc
+        self._order = order
+        self._k_rows = k_rows
+        self._n_var = n_var
+        self._n_rows = n_rows
+
+        coll_vals, coll_lo = self._collision_values(z)
+        data = self._entry_vals.copy()
+        data[self._core[0].size : self._core[0].size + n_coll_entries] = coll_vals
+        a_csc.data = data[order]
+        lo = np.concatenate([self._core_lo, coll_lo, np.zeros(k_rows)])
+        hi = np.concatenate([self._core_hi, np.full(k_rows, np.inf), np.full(k_rows, np.inf)])
+        rho = self.settings.prox_weight
+        p = sp.diags(np.full(n_var, rho), format="csc")
+        self._q_lin = np.concatenate([self._q_core, np.full(k_rows, self.settings.penalty)])
+        self._qp = osqp.OSQP()
+        self._qp.setup(
+            p,
+            self._q_lin - rho * z,
+            a_csc,
+            lo,
+            hi,
+            verbose=False,
+            eps_abs=self.settings.eps_loose,
+            eps_rel=self.settings.eps_loose,
+            max_iter=self.settings.osqp_max_iter,
+            polishing=False,
+            check_dualgap=False,
+            warm_starting=True,
+            alpha=1.6,
+        )
+        if y is not None and y.size == n_rows:
+            self._qp.warm_start(x=z, y=y)
+        else:
+            self._qp.warm_start(x=z)
+        self._setups += 1
+
+    def _collision_values(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Values of the collision entries (in `_coll_r/_coll_c` order) and the rows' lower bounds at z."""
+        nu_p, nu_o = self._normals(z)
+        dim = self.scenario.dim
+        n_pairs, n_obs = len(self._pairs), len(self._obs)
+        vals = []
+        for k in range(dim):
+            if n_pairs:
+                vals += [nu_p[:, k], -nu_p[:, k]]
+        for k in range(dim):
+            if n_obs:
+                vals.append(nu_o[:, k])
+        vals.append(np.ones(self._k_rows))
+        margin = 1 + self.settings.collision_margin
+        lo_pairs = np.full(n_pairs, self.d_agent * margin)
+        if n_obs:
+            m = self._obs[:, 1]
+            lo_obs = self.d_obs[m] * margin + np.einsum("kd,kd->k", nu_o, self.obs_c[m])
+        else:
+            lo_obs = np.zeros(0)
+        return np.concatenate(vals) if vals else np.zeros(0), np.concatenate([lo_pairs, lo_obs])
+
+    # ---------- iterate conversion ----------
+
+    def _to_z(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+        lay = self.lay
+        z = np.zeros(lay.n_core)
+        blocks = z.reshape(lay.n, lay.block)
+        xs = states / self.scaling.state
+        w = controls / self.scaling.u_max
+        nxs = (lay.t + 1) * lay.nx
+        nw = lay.t * lay.nu
+        blocks[:, :nxs] = xs.reshape(lay.n, -1)
+        blocks[:, nxs : nxs + nw] = np.maximum(w, 0).reshape(lay.n, -1)
+        blocks[:, nxs + nw : nxs + 2 * nw] = np.maximum(-w, 0).reshape(lay.n, -1)
+        return z
+
+    def _from_z(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        lay = self.lay
+        blocks = z[: lay.n_core].reshape(lay.n, lay.block)
+        nxs = (lay.t + 1) * lay.nx
+        nw = lay.t * lay.nu
+        states = blocks[:, :nxs].reshape(lay.n, lay.t + 1, lay.nx) * self.scaling.state
+        w = blocks[:, nxs : nxs + nw] - blocks[:, nxs + nw : nxs + 2 * nw]
+        return states, w.reshape(lay.n, lay.t, lay.nu) * self.scaling.u_max
+
+    def _fuel(self, z: np.ndarray) -> float:
+        return float(z[self._w_cols].sum() * self.scaling.u_max * self.scenario.dt)
+
+    def _max_slack(self, z: np.ndarray) -> float:
+        slacks = np.concatenate([z[self._term_slack_cols], z[self.lay.n_core :]])
+        return float(np.maximum(slacks, 0).max(initial=0.0))
+
+    # ---------- SCP ----------
+
+    def refine(self, states: np.ndarray | None = None, controls: np.ndarray | None = None) -> RefineResult:
+        """Run SCP from (states (N, T+1, nx), controls (N, T, nu)); the straight line when None."""
+        t_start = time.perf_counter()
+        cfg = self.settings
+        warm = states is not None
+        if states is None:
+            states, controls = interpolation(self.scenario)
+        elif controls is None:
+            from planner.guess import controls_from_states
+
+            controls = controls_from_states(self.scenario, states)
+        z = self._to_z(np.asarray(states, float), np.asarray(controls, float))
+        self._setups = 0
+        pairs, obs = self._close_pairs(z, 1 + cfg.candidate_buffer)
+        self._pairs = np.array(sorted(pairs), dtype=int).reshape(-1, 3)
+        self._obs = np.array(sorted(obs), dtype=int).reshape(-1, 3)
+        z = np.concatenate([z, np.zeros(len(self._pairs) + len(self._obs))])
+        self._setup(z, None)
+        t_setup = time.perf_counter() - t_start
+
+        history: list[IterationRecord] = []
+        osqp_total = 0
+        status = SolverStatus.MAX_ITERATIONS
+        message = ""
+        eps = cfg.eps_loose
+        fuel_prev = np.inf
+        for it in range(1, cfg.max_iterations + 1):
+            if cfg.time_limit_s is not None and time.perf_counter() - t_start > cfg.time_limit_s:
+                status, message = SolverStatus.TIME_LIMIT, f"stopped after {cfg.time_limit_s} s"
+                break
+            res = self._qp.solve(raise_error=False)
+            osqp_total += res.info.iter
+            if res.x is None or not np.all(np.isfinite(res.x)):
+                status, message = SolverStatus.ERROR, f"OSQP returned no solution ({res.info.status})"
+                break
+            z_new = res.x
+            step = float(np.abs(z_new - z).max())
+            fuel = self._fuel(z_new)
+            slack = self._max_slack(z_new)
+            history.append(IterationRecord(it, fuel, slack, step, res.info.iter, res.info.status))
+            z = z_new
+            converged = slack <= cfg.slack_tol and (
+                step <= cfg.step_tol or abs(fuel - fuel_prev) <= cfg.fuel_tol * max(abs(fuel), 1e-12)
+            )
+            fuel_prev = fuel
+            if converged and eps <= cfg.eps_tight:
+                status = SolverStatus.CONVERGED
+                break
+            # New pairs that came close outside the pattern force a new setup.
+            pairs, obs = self._close_pairs(z, 1 + 0.5 * cfg.candidate_buffer)
+            new_pairs = pairs - {tuple(p) for p in self._pairs.tolist()}
+            new_obs = obs - {tuple(o) for o in self._obs.tolist()}
+            if step <= cfg.switch_step or converged:
+                eps = cfg.eps_tight
+            if new_pairs or new_obs:
+                z = self._grow_pattern(z, new_pairs, new_obs)
+            else:
+                self._relinearize(z)
+            self._qp.update_settings(eps_abs=eps, eps_rel=eps)
+
+        if status in (SolverStatus.CONVERGED, SolverStatus.MAX_ITERATIONS, SolverStatus.TIME_LIMIT):
+            # Final solve at the current linearization with a tight tolerance.
+            self._relinearize(z)
+            self._qp.update_settings(eps_abs=cfg.eps_final, eps_rel=cfg.eps_final)
+            res = self._qp.solve(raise_error=False)
+            osqp_total += res.info.iter
+            if res.x is not None and np.all(np.isfinite(res.x)):
+                z = res.x
+        t_solve = time.perf_counter() - t_start - t_setup
+
+        final_states, final_controls = self._finish(z)
+        metrics = evaluate(self.scenario, final_states, final_controls)
+        slack = self._max_slack(z)
+        if status != SolverStatus.ERROR and (slack > 1e3 * cfg.slack_tol or not metrics.feasible):
+            if status == SolverStatus.CONVERGED or slack > 1e3 * cfg.slack_tol:
+                status = SolverStatus.INFEASIBLE
+                message = message or (
+                    f"no feasible plan found: largest slack {slack:.3g}, "
+                    f"largest relative violation {metrics.relative_violations.max():.3g}"
+                )
+        total = time.perf_counter() - t_start
+        return RefineResult(
+            status=status,
+            states=final_states,
+            controls=final_controls,
+            metrics=metrics,
+            iterations=len(history),
+            osqp_iterations=osqp_total,
+            history=history,
+            timings={"setup_s": t_setup, "solve_s": t_solve, "finish_s": total - t_setup - t_solve, "total_s": total},
+            warm_started=warm,
+            message=message,
+            setups=self._setups,
+        )
+
+    def _relinearize(self, z: np.ndarray) -> None:
+        """Re-linearize the collision rows at z and recentre the proximal term."""
+        coll_vals, coll_lo = self._collision_values(z)
+        r0 = self._core_rows
+        lo = np.concatenate([self._core_lo, coll_lo, np.zeros(self._k_rows)])
+        hi = np.concatenate([self._core_hi, np.full(2 * self._k_rows, np.inf)])
+        kwargs = {"q": self._q_lin - self.settings.prox_weight * z, "l": lo, "u": hi}
+        if self._k_rows:
+            kwargs["Ax"] = coll_vals
+            kwargs["Ax_idx"] = self._coll_pos.astype(np.int64)
+        del r0
+        self._qp.update(**kwargs)
+
+    def _grow_pattern(self, z: np.ndarray, new_pairs: set, new_obs: set) -> np.ndarray:
+        """Add candidate rows and set the QP up again, keeping the iterate (new slacks start at zero)."""
+        lay = self.lay
+        old_pairs, old_obs = self._pairs, self._obs
+        old_slack = z[lay.n_core :]
+        pairs = sorted({tuple(p) for p in old_pairs.tolist()} | new_pairs)
+        obs = sorted({tuple(o) for o in old_obs.tolist()} | new_obs)
+        keep = {tuple(p): s for p, s in zip(old_pairs.tolist(), old_slack[: len(old_pairs)], strict=True)}
+        keep_o = {tuple(o): s for o, s in zip(old_obs.tolist(), old_slack[len(old_pairs) :], strict=True)}
+        self._pairs = np.array(pairs, dtype=int).reshape(-1, 3)
+        self._obs = np.array(obs, dtype=int).reshape(-1, 3)
+        slack = [keep.get(p, 0.0) for p in pairs] + [keep_o.get(o, 0.0) for o in obs]
+        z = np.concatenate([z[: lay.n_core], np.array(slack, dtype=float)])
+        self._setup(z, None)
+        return z
+
+    def _finish(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Exact plan from the QP iterate: clip controls, roll out, correct x(T) on unsaturated controls."""
+        s = self.scenario
+        _, controls = self._from_z(z)
+        controls = np.clip(controls, -s.u_max, s.u_max)
+        g = control_to_final(self.a, self.b, s.horizon)  # (nx, T*nu)
+        for _ in range(3):
+            states = rollout(self.a, self.b, s.starts, controls)
+            err = s.goals - states[:, -1]  # (N, nx)
+            if np.all(np.abs(err) / self.scaling.state <= 1e-12):
+                break
+            for i in range(s.n_agents):
+                u = controls[i].ravel()
+                free = np.abs(u) < s.u_max * (1 - 1e-9)
+                cols = g[:, free] if free.sum() >= s.nx else g
+                delta, *_ = np.linalg.lstsq(cols * self.scaling.u_max / self.scaling.state[:, None],
+                                            err[i] / self.scaling.state, rcond=None)
+                if free.sum() >= s.nx:
+                    u[free] += delta * self.scaling.u_max
+                else:
+                    u += delta * self.scaling.u_max
+                controls[i] = np.clip(u, -s.u_max, s.u_max).reshape(s.horizon, s.nu)
+        states = rollout(self.a, self.b, s.starts, controls)
+        return states, controls
+
+
+def refine(
+    scenario: Scenario,
+    states: np.ndarray | None = None,
+    controls: np.ndarray | None = None,
+    settings: RefinerSettings | None = None,
+) -> RefineResult:
+    """Refine a plan for `scenario` from the given initial iterate (straight line when None)."""
+    return Refiner(scenario, settings).refine(states, controls)

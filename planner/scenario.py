@@ -1,0 +1,269 @@
+"""Scenario schema shared by the library, the CLI and the API (pydantic v2).
+
+A scenario is one planning problem: dynamics, time grid, actuation bound, geometry and the
+agents' start and goal states. Validation is strict: every error names the field and the reason.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+from pydantic_core import InitErrorDetails, PydanticCustomError
+
+# CWH mean motion of a 500 km circular orbit, rad/s (the paper's PRO cases).
+DEFAULT_MEAN_MOTION = 0.001131
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Size limits enforced at validation; pass as ``context={"limits": Limits(...)}``."""
+
+    max_agents: int = 50
+    max_horizon: int = 400
+    max_obstacles: int = 50
+
+
+DEFAULT_LIMITS = Limits()
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+
+class DoubleIntegrator(_Strict):
+    """Free-space point mass: acceleration equals thrust, in 2-D or 3-D."""
+
+    model: Literal["double_integrator"] = "double_integrator"
+    dim: Literal[2, 3] = 2
+
+    @property
+    def spatial_dim(self) -> int:
+        return self.dim
+
+
+class CWH(_Strict):
+    """Clohessy-Wiltshire relative motion about a circular orbit; LVLH x radial, y along-track, z normal."""
+
+    model: Literal["cwh"] = "cwh"
+    mean_motion: FiniteFloat = Field(DEFAULT_MEAN_MOTION, gt=0, description="rad/s")
+
+    @property
+    def spatial_dim(self) -> int:
+        return 3
+
+
+Dynamics = Annotated[DoubleIntegrator | CWH, Field(discriminator="model")]
+
+
+class Agent(_Strict):
+    start: list[FiniteFloat] = Field(description="position then velocity")
+    goal: list[FiniteFloat] = Field(description="position then velocity, to be reached at t = T")
+
+
+class Obstacle(_Strict):
+    center: list[FiniteFloat]
+    radius: FiniteFloat = Field(ge=0)
+
+
+def _limits(info: ValidationInfo) -> Limits:
+    ctx = info.context or {}
+    return ctx.get("limits", DEFAULT_LIMITS)
+
+
+def _error(loc: tuple, message: str, value: object) -> InitErrorDetails:
+    return InitErrorDetails(
+        type=PydanticCustomError("scenario", message), loc=loc, input=value
+    )
+
+
+class Scenario(_Strict):
+    """One swarm planning problem. Distances must hold at every step t = 0..T."""
+
+    dynamics: Dynamics = Field(default_factory=DoubleIntegrator)
+    dt: FiniteFloat = Field(1.0, gt=0, description="seconds per step")
+    horizon: int = Field(10, ge=1, description="number of steps T")
+    u_max: FiniteFloat = Field(0.1, gt=0, description="bound on each acceleration component")
+    agent_radius: FiniteFloat = Field(0.05, ge=0)
+    clearance: FiniteFloat = Field(0.05, ge=0)
+    agents: list[Agent] = Field(min_length=1)
+    obstacles: list[Obstacle] = Field(default_factory=list)
+
+    model_config = ConfigDict(
+        extra="forbid",
+        allow_inf_nan=False,
+        frozen=True,
+        json_schema_extra={
+            "examples": [
+                {
+                    "dynamics": {"model": "double_integrator", "dim": 2},
+                    "dt": 1.0,
+                    "horizon": 10,
+                    "u_max": 0.1,
+                    "agent_radius": 0.1,
+                    "clearance": 0.1,
+                    "agents": [{"start": [0, 0, 0, 0], "goal": [1, 1, 0, 0]}],
+                    "obstacles": [{"center": [0.5, 0.45], "radius": 0.1}],
+                }
+            ]
+        },
+    )
+
+    @field_validator("horizon")
+    @classmethod
+    def _horizon_limit(cls, v: int, info: ValidationInfo) -> int:
+        limit = _limits(info).max_horizon
+        if v > limit:
+            raise ValueError(f"horizon {v} exceeds the limit of {limit} steps")
+        return v
+
+    @field_validator("agents")
+    @classmethod
+    def _agent_limit(cls, v: list[Agent], info: ValidationInfo) -> list[Agent]:
+        limit = _limits(info).max_agents
+        if len(v) > limit:
+            raise ValueError(f"{len(v)} agents exceed the limit of {limit}")
+        return v
+
+    @field_validator("obstacles")
+    @classmethod
+    def _obstacle_limit(cls, v: list[Obstacle], info: ValidationInfo) -> list[Obstacle]:
+        limit = _limits(info).max_obstacles
+        if len(v) > limit:
+            raise ValueError(f"{len(v)} obstacles exceed the limit of {limit}")
+        return v
+
+    @model_validator(mode="after")
+    def _check_geometry(self) -> Scenario:
+        errors: list[InitErrorDetails] = []
+        nx, dim = self.nx, self.dim
+        for k, agent in enumerate(self.agents):
+            for name in ("start", "goal"):
+                vec = getattr(agent, name)
+                if len(vec) != nx:
+                    errors.append(
+                        _error(("agents", k, name), f"expected {nx} numbers (position then velocity), got {len(vec)}", vec)
+                    )
+        for m, obs in enumerate(self.obstacles):
+            if len(obs.center) != dim:
+                errors.append(_error(("obstacles", m, "center"), f"expected {dim} numbers, got {len(obs.center)}", obs.center))
+        if not errors:
+            errors = self._distance_errors()
+        if errors:
+            raise ValidationError.from_exception_data("Scenario", errors)
+        return self
+
+    def _distance_errors(self) -> list[InitErrorDetails]:
+        errors: list[InitErrorDetails] = []
+        for name, states in (("start", self.starts), ("goal", self.goals)):
+            pos = states[:, : self.dim]
+            for i in range(self.n_agents):
+                for j in range(i + 1, self.n_agents):
+                    dist = float(np.linalg.norm(pos[i] - pos[j]))
+                    if dist < self.agent_separation * (1 - 1e-9):
+                        errors.append(
+                            _error(
+                                ("agents", j, name),
+                                f"{name} is {dist:.6g} from agent {i}'s, less than the required "
+                                f"{self.agent_separation:.6g} (2*agent_radius + clearance)",
+                                list(states[j]),
+                            )
+                        )
+                for m in range(self.n_obstacles):
+                    dist = float(np.linalg.norm(pos[i] - self.obstacle_centers[m]))
+                    if dist < self.obstacle_separation[m] * (1 - 1e-9):
+                        errors.append(
+                            _error(
+                                ("agents", i, name),
+                                f"{name} is {dist:.6g} from obstacle {m}'s center, less than the required "
+                                f"{self.obstacle_separation[m]:.6g} (agent_radius + radius + clearance)",
+                                list(states[i]),
+                            )
+                        )
+        return errors
+
+    # Derived quantities, as numpy arrays with documented shapes.
+    @property
+    def dim(self) -> int:
+        """Spatial dimension (2 or 3); also the control dimension."""
+        return self.dynamics.spatial_dim
+
+    @property
+    def nx(self) -> int:
+        return 2 * self.dim
+
+    @property
+    def nu(self) -> int:
+        return self.dim
+
+    @property
+    def n_agents(self) -> int:
+        return len(self.agents)
+
+    @property
+    def n_obstacles(self) -> int:
+        return len(self.obstacles)
+
+    @cached_property
+    def starts(self) -> np.ndarray:
+        """(N, nx) start states."""
+        return np.array([a.start for a in self.agents], dtype=float)
+
+    @cached_property
+    def goals(self) -> np.ndarray:
+        """(N, nx) goal states."""
+        return np.array([a.goal for a in self.agents], dtype=float)
+
+    @cached_property
+    def obstacle_centers(self) -> np.ndarray:
+        """(M, dim) obstacle centers."""
+        return np.array([o.center for o in self.obstacles], dtype=float).reshape(-1, self.dim)
+
+    @cached_property
+    def obstacle_radii(self) -> np.ndarray:
+        """(M,) obstacle radii."""
+        return np.array([o.radius for o in self.obstacles], dtype=float)
+
+    @property
+    def agent_separation(self) -> float:
+        """Required center distance between two agents."""
+        return 2 * self.agent_radius + self.clearance
+
+    @property
+    def obstacle_separation(self) -> np.ndarray:
+        """(M,) required center distance between an agent and each obstacle."""
+        return self.agent_radius + self.obstacle_radii + self.clearance
+
+    @property
+    def duration(self) -> float:
+        return self.dt * self.horizon
+
+
+def load_scenario(data: dict | str | bytes, limits: Limits = DEFAULT_LIMITS) -> Scenario:
+    """Validate a scenario from a dict or a JSON document."""
+    ctx = {"limits": limits}
+    if isinstance(data, dict):
+        return Scenario.model_validate(data, context=ctx)
+    return Scenario.model_validate_json(data, context=ctx)
+
+
+def describe_errors(err: ValidationError) -> str:
+    """One line per error: dotted field path and reason."""
+    parts = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "scenario"
+        parts.append(f"{loc}: {e['msg']}")
+    return "; ".join(parts)
