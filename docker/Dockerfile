@@ -53,7 +53,8 @@ RUN set -eu; \
 
 # 3) the project itself (no dependency resolution: everything is already installed).
 #    README.md is optional in the context (pyproject names it; a stub is written when absent).
-#    torch's C++ headers and cmake files are dropped: only needed to compile extensions.
+#    Slimming (about 250 MB): torch's C++ headers, cmake files, C++ test binaries (torch/test, torch/bin
+#    except torch_shm_manager), the packages' own test suites, and pip/setuptools (the venv is read-only).
 COPY pyproject.toml README.md* /src/
 COPY planner/ /src/planner/
 COPY service/ /src/service/
@@ -61,9 +62,13 @@ RUN set -eu; \
     [ -f /src/README.md ] || echo "# swarm-planner" > /src/README.md; \
     pip install --no-deps /src; \
     pip check; \
-    rm -rf /opt/venv/lib/python3*/site-packages/torch/include \
-           /opt/venv/lib/python3*/site-packages/torch/share/cmake; \
-    python -c 'import planner, torch; print("ok", torch.__version__)'
+    sp="$(python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"; \
+    rm -rf "$sp/torch/include" "$sp/torch/share/cmake" "$sp/torch/test"; \
+    find "$sp/torch/bin" -mindepth 1 ! -name torch_shm_manager -exec rm -rf {} +; \
+    find "$sp" -depth -type d -name tests ! -path "$sp/torch/*" -exec rm -rf {} +; \
+    python -m pip uninstall -q -y pip setuptools wheel 2>/dev/null || true; \
+    rm -rf "$sp"/_distutils_hack "$sp"/distutils-precedence.pth; \
+    python -c 'import planner, torch, numpy, scipy, osqp, fastapi, uvicorn, matplotlib, prometheus_client; print("ok", torch.__version__)'
 
 # ---------------------------------------------------------------- final stage
 FROM ${BASE_IMAGE} AS final
@@ -73,8 +78,8 @@ LABEL org.opencontainers.image.title="swarm-planner" \
 
 ARG APP_UID=10001
 RUN set -eu; \
-    groupadd --system --gid "${APP_UID}" planner; \
-    useradd --system --uid "${APP_UID}" --gid planner --home-dir /app --no-create-home \
+    groupadd --gid "${APP_UID}" planner; \
+    useradd --uid "${APP_UID}" --gid planner --home-dir /app --no-create-home \
             --shell /usr/sbin/nologin planner; \
     mkdir -p /app /data; chown planner:planner /data
 

@@ -5,6 +5,8 @@ State = position then velocity (nx = 2*dim); control = acceleration (nu = dim), 
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 from scipy.linalg import expm
 
@@ -37,8 +39,16 @@ def zoh(ac: np.ndarray, bc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarr
 
 
 def discrete(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
-    """(A: (nx, nx), B: (nx, nu)) with x(t+1) = A x(t) + B u(t)."""
-    return zoh(*continuous(scenario.dynamics), scenario.dt)
+    """(A: (nx, nx), B: (nx, nu)) with x(t+1) = A x(t) + B u(t). Cached per (dynamics, dt); do not mutate."""
+    return _discrete(scenario.dynamics, scenario.dt)
+
+
+@lru_cache(maxsize=256)
+def _discrete(dynamics: DoubleIntegrator | CWH, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    a, b = zoh(*continuous(dynamics), dt)
+    a.setflags(write=False)
+    b.setflags(write=False)
+    return a, b
 
 
 def rollout(a: np.ndarray, b: np.ndarray, x0: np.ndarray, controls: np.ndarray) -> np.ndarray:

@@ -56,18 +56,26 @@ class RefinerSettings:
 
     max_iterations: int = 40
     time_limit_s: float | None = None
-    prox_weight: float = 0.2  # rho: proximal (trust-region) weight
-    penalty: float = 1e3  # M: exact-penalty weight on slacks
-    step_tol: float = 2e-4
-    fuel_tol: float = 1e-6
-    slack_tol: float = 1e-6
-    eps_loose: float = 1e-3  # OSQP tolerance while the iterate still moves
-    eps_tight: float = 1e-5  # ... near convergence
-    eps_final: float = 1e-6  # ... for the final solve
-    switch_step: float = 1e-2  # step below which the tight tolerance is used
-    collision_margin: float = 1e-4  # relative margin added to required distances
+    prox_weight: float = 0.2  # trust-region weight on positions that appear in collision rows
+    prox_min: float = 1e-3  # small proximal weight on every variable, for a strongly convex QP
+    penalty: float = 1e2  # M: exact-penalty weight on slacks
+    prox_control: float = 1e-3  # proximal weight on controls (non-dimensional w)
+    convex_loop: bool = False
+    prox_final: float = 1e-3  # proximal weight in the final phase (states and slacks)
+    prox_final_control: float = 1e-3  # ... on the controls
+    final_solves: int = 4
+    step_tol: float = 2e-3  # largest position change (units of L) that counts as converged
+    fuel_tol: float = 1e-3  # relative fuel change that counts as converged
+    slack_tol: float = 1e-3  # largest slack tolerated in the loop (ADMM accuracy there is eps_loose)
+    eps_loose: float = 1e-3  # OSQP tolerance during the SCP loop
+    eps_final: float = 1e-5  # ... for the final solve
+    infeasible_slack: float = 1e-5  # a final slack above this means no feasible plan was found
+    collision_margin: float = 1e-3  # relative margin added to required distances
     candidate_buffer: float = 1.0  # pairs closer than (1 + buffer) * d in an iterate get rows
     osqp_max_iter: int = 4000
+    polish: bool = False
+    polish_settings: dict = field(default_factory=dict)
+    alpha: float = 1.6
 
 
 @dataclass
@@ -113,16 +121,19 @@ class RefineResult:
 
 @dataclass
 class Scaling:
-    """Non-dimensionalization: positions by L, velocities by V, controls by u_max (so |w| <= 1)."""
+    """Non-dimensionalization: positions by L, velocities by V, controls by u_ref = min(u_max, V/dt), the
+    acceleration that changes the velocity by V in one step (so a meaningful burn is w of order one)."""
 
     state: np.ndarray  # (nx,)
     length: float
-    u_max: float
+    u_ref: float
+    w_max: float  # u_max / u_ref >= 1
 
     @classmethod
     def of(cls, scenario: Scenario) -> Scaling:
         s = state_scale(scenario)
-        return cls(state=s, length=float(s[0]), u_max=scenario.u_max)
+        u_ref = min(scenario.u_max, float(s[-1]) / scenario.dt)
+        return cls(state=s, length=float(s[0]), u_ref=u_ref, w_max=scenario.u_max / u_ref)
 
 
 @dataclass
@@ -169,7 +180,7 @@ class Refiner:
         self.scaling = Scaling.of(scenario)
         sc = self.scaling.state
         self.a_s = self.a * sc[None, :] / sc[:, None]  # D^-1 A D
-        self.b_s = self.b * self.scaling.u_max / sc[:, None]  # D^-1 B u_max
+        self.b_s = self.b * self.scaling.u_ref / sc[:, None]  # D^-1 B u_ref
         self.lay = _Layout(scenario.n_agents, scenario.horizon, scenario.nx, scenario.nu)
         self.d_agent = scenario.agent_separation / self.scaling.length
         self.d_obs = scenario.obstacle_separation / self.scaling.length
@@ -235,7 +246,7 @@ class Refiner:
         r += nb
         n_w = 2 * n * t * nu
         lo.append(np.zeros(nb))
-        hi.append(np.concatenate([np.ones(n_w), np.full(nb - n_w, np.inf)]))
+        hi.append(np.concatenate([np.full(n_w, self.scaling.w_max), np.full(nb - n_w, np.inf)]))
 
         self._core = (np.concatenate(rows), np.concatenate(cols), np.concatenate(vals))
         self._core_rows = r
@@ -244,7 +255,7 @@ class Refiner:
 
         q = np.zeros(lay.n_core)
         w_cols = np.concatenate([lay.wp(i3, t3, m3).ravel(), lay.wm(i3, t3, m3).ravel()])
-        q[w_cols] = 1.0  # fuel in units of u_max * dt
+        q[w_cols] = 1.0  # fuel in units of u_ref * dt
         slack_cols = np.concatenate([lay.sp(i2, k2).ravel(), lay.sm(i2, k2).ravel()])
         q[slack_cols] = self.settings.penalty
         self._q_core = q
@@ -349,8 +360,15 @@ class Refiner:
         a_csc.data = data[order]
         lo = np.concatenate([self._core_lo, coll_lo, np.zeros(k_rows)])
         hi = np.concatenate([self._core_hi, np.full(k_rows, np.inf), np.full(k_rows, np.inf)])
-        rho = self.settings.prox_weight
-        p = sp.diags(np.full(n_var, rho), format="csc")
+        self._hi = hi
+        n_term = 2 * lay.n * lay.nx  # s+- bound rows close the core block
+        self._slack_rows = np.concatenate([np.arange(r0 - n_term, r0), r0 + k_rows + np.arange(k_rows)])
+        rho = np.full(n_var, self.settings.prox_min)
+        rho[self._w_cols] = self.settings.prox_control
+        pos_cols = coll_c[coll_c < lay.n_core]
+        rho[pos_cols] = self.settings.prox_weight
+        self._rho = rho
+        p = sp.diags(rho, format="csc")
         self._q_lin = np.concatenate([self._q_core, np.full(k_rows, self.settings.penalty)])
         self._qp = osqp.OSQP()
         self._qp.setup(
@@ -362,11 +380,12 @@ class Refiner:
             verbose=False,
             eps_abs=self.settings.eps_loose,
             eps_rel=self.settings.eps_loose,
+            scaled_termination=False,
             max_iter=self.settings.osqp_max_iter,
-            polishing=False,
+            polishing=self.settings.polish,
             check_dualgap=False,
             warm_starting=True,
-            alpha=1.6,
+            alpha=self.settings.alpha,
         )
         if y is not None and y.size == n_rows:
             self._qp.warm_start(x=z, y=y)
@@ -403,7 +422,7 @@ class Refiner:
         z = np.zeros(lay.n_core)
         blocks = z.reshape(lay.n, lay.block)
         xs = states / self.scaling.state
-        w = controls / self.scaling.u_max
+        w = controls / self.scaling.u_ref
         nxs = (lay.t + 1) * lay.nx
         nw = lay.t * lay.nu
         blocks[:, :nxs] = xs.reshape(lay.n, -1)
@@ -418,10 +437,10 @@ class Refiner:
         nw = lay.t * lay.nu
         states = blocks[:, :nxs].reshape(lay.n, lay.t + 1, lay.nx) * self.scaling.state
         w = blocks[:, nxs : nxs + nw] - blocks[:, nxs + nw : nxs + 2 * nw]
-        return states, w.reshape(lay.n, lay.t, lay.nu) * self.scaling.u_max
+        return states, w.reshape(lay.n, lay.t, lay.nu) * self.scaling.u_ref
 
     def _fuel(self, z: np.ndarray) -> float:
-        return float(z[self._w_cols].sum() * self.scaling.u_max * self.scenario.dt)
+        return float(z[self._w_cols].sum() * self.scaling.u_ref * self.scenario.dt)
 
     def _max_slack(self, z: np.ndarray) -> float:
         slacks = np.concatenate([z[self._term_slack_cols], z[self.lay.n_core :]])
@@ -451,11 +470,11 @@ class Refiner:
 
         history: list[IterationRecord] = []
         osqp_total = 0
-        status = SolverStatus.MAX_ITERATIONS
+        status = SolverStatus.CONVERGED
         message = ""
-        eps = cfg.eps_loose
         fuel_prev = np.inf
-        for it in range(1, cfg.max_iterations + 1):
+        # Without collision rows the problem is convex: the final solve alone is exact.
+        for it in range(1, cfg.max_iterations + 1 if (self._k_rows or cfg.convex_loop) else 1):
             if cfg.time_limit_s is not None and time.perf_counter() - t_start > cfg.time_limit_s:
                 status, message = SolverStatus.TIME_LIMIT, f"stopped after {cfg.time_limit_s} s"
                 break
@@ -465,7 +484,9 @@ class Refiner:
                 status, message = SolverStatus.ERROR, f"OSQP returned no solution ({res.info.status})"
                 break
             z_new = res.x
-            step = float(np.abs(z_new - z).max())
+            step = float(np.abs(self._positions(z_new) - self._positions(z)).max())
+            if not self._k_rows:
+                step = float(np.abs(z_new[self._w_cols] - z[self._w_cols]).max())
             fuel = self._fuel(z_new)
             slack = self._max_slack(z_new)
             history.append(IterationRecord(it, fuel, slack, step, res.info.iter, res.info.status))
@@ -474,41 +495,54 @@ class Refiner:
                 step <= cfg.step_tol or abs(fuel - fuel_prev) <= cfg.fuel_tol * max(abs(fuel), 1e-12)
             )
             fuel_prev = fuel
-            if converged and eps <= cfg.eps_tight:
-                status = SolverStatus.CONVERGED
-                break
             # New pairs that came close outside the pattern force a new setup.
             pairs, obs = self._close_pairs(z, 1 + 0.5 * cfg.candidate_buffer)
             new_pairs = pairs - {tuple(p) for p in self._pairs.tolist()}
             new_obs = obs - {tuple(o) for o in self._obs.tolist()}
-            if step <= cfg.switch_step or converged:
-                eps = cfg.eps_tight
             if new_pairs or new_obs:
                 z = self._grow_pattern(z, new_pairs, new_obs)
+            elif converged:
+                break
             else:
                 self._relinearize(z)
-            self._qp.update_settings(eps_abs=eps, eps_rel=eps)
+        else:
+            if self._k_rows:
+                status = SolverStatus.MAX_ITERATIONS
 
-        if status in (SolverStatus.CONVERGED, SolverStatus.MAX_ITERATIONS, SolverStatus.TIME_LIMIT):
-            # Final solve at the current linearization with a tight tolerance.
-            self._relinearize(z)
-            self._qp.update_settings(eps_abs=cfg.eps_final, eps_rel=cfg.eps_final)
-            res = self._qp.solve(raise_error=False)
-            osqp_total += res.info.iter
-            if res.x is not None and np.all(np.isfinite(res.x)):
+        if status != SolverStatus.ERROR:
+            # Final phase at the last linearization: a few proximal-point solves with a light proximal term
+            # on the controls, tight tolerance and polishing, until a polished solution stops moving. A
+            # polished solution is exact for its QP; its fixed point is the optimum of the convex problem
+            # (the LP optimum when there are no collision rows).
+            self._qp.update_settings(eps_abs=cfg.eps_final, eps_rel=cfg.eps_final, polishing=True)
+            candidates = [self._candidate(z)]
+            for k in range(cfg.final_solves):
+                self._relinearize(z, final=True, first=k == 0)
+                res = self._qp.solve(raise_error=False)
+                osqp_total += res.info.iter
+                if res.x is None or not np.all(np.isfinite(res.x)):
+                    break
+                step = float(np.abs(res.x[self._w_cols] - z[self._w_cols]).max())
                 z = res.x
-        t_solve = time.perf_counter() - t_start - t_setup
-
-        final_states, final_controls = self._finish(z)
-        metrics = evaluate(self.scenario, final_states, final_controls)
-        slack = self._max_slack(z)
-        if status != SolverStatus.ERROR and (slack > 1e3 * cfg.slack_tol or not metrics.feasible):
-            if status == SolverStatus.CONVERGED or slack > 1e3 * cfg.slack_tol:
-                status = SolverStatus.INFEASIBLE
-                message = message or (
-                    f"no feasible plan found: largest slack {slack:.3g}, "
-                    f"largest relative violation {metrics.relative_violations.max():.3g}"
+                history.append(
+                    IterationRecord(len(history) + 1, self._fuel(z), self._max_slack(z), step, res.info.iter,
+                                    f"{res.info.status} (final, polish {res.info.status_polish})")
                 )
+                candidates.append(self._candidate(z))
+                if res.info.status_polish == 1 and step <= 1e-7 * self.scaling.w_max:
+                    break
+        else:
+            candidates = [self._candidate(z)]
+        t_solve = time.perf_counter() - t_start - t_setup
+        # The best finished plan: feasible and least fuel, else least violation.
+        final_states, final_controls, metrics = min(
+            candidates, key=lambda c: (not c[2].feasible, c[2].fuel if c[2].feasible else c[2].relative_violations.max())
+        )
+        if status != SolverStatus.ERROR and not metrics.feasible:
+            status = SolverStatus.INFEASIBLE
+            message = message or (
+                f"no feasible plan found: largest relative violation {metrics.relative_violations.max():.3g}"
+            )
         total = time.perf_counter() - t_start
         return RefineResult(
             status=status,
@@ -524,17 +558,30 @@ class Refiner:
             setups=self._setups,
         )
 
-    def _relinearize(self, z: np.ndarray) -> None:
-        """Re-linearize the collision rows at z and recentre the proximal term."""
+    def _candidate(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, Metrics]:
+        states, controls = self._finish(z)
+        return states, controls, evaluate(self.scenario, states, controls)
+
+    def _relinearize(self, z: np.ndarray, final: bool = False, first: bool = False) -> None:
+        """Re-linearize the collision rows at z and recentre the proximal term (the light one when final)."""
         coll_vals, coll_lo = self._collision_values(z)
-        r0 = self._core_rows
         lo = np.concatenate([self._core_lo, coll_lo, np.zeros(self._k_rows)])
-        hi = np.concatenate([self._core_hi, np.full(2 * self._k_rows, np.inf)])
-        kwargs = {"q": self._q_lin - self.settings.prox_weight * z, "l": lo, "u": hi}
+        rho = self._rho
+        hi = self._hi
+        if final:
+            rho = np.full_like(self._rho, self.settings.prox_final)
+            rho[self._w_cols] = self.settings.prox_final_control
+            # Slacks are pinned to zero: the final problem has hard constraints.
+            hi = self._hi.copy()
+            hi[self._slack_rows] = 0.0
+        if first:
+            self._qp.update(Px=rho)
+        # l and u travel together: OSQP validates l <= u in its scaled units, where an equality row
+        # updated on one side only can fail by rounding (and then the whole update is dropped).
+        kwargs = {"q": self._q_lin - rho * z, "l": lo, "u": hi}
         if self._k_rows:
             kwargs["Ax"] = coll_vals
             kwargs["Ax_idx"] = self._coll_pos.astype(np.int64)
-        del r0
         self._qp.update(**kwargs)
 
     def _grow_pattern(self, z: np.ndarray, new_pairs: set, new_obs: set) -> np.ndarray:
@@ -568,12 +615,12 @@ class Refiner:
                 u = controls[i].ravel()
                 free = np.abs(u) < s.u_max * (1 - 1e-9)
                 cols = g[:, free] if free.sum() >= s.nx else g
-                delta, *_ = np.linalg.lstsq(cols * self.scaling.u_max / self.scaling.state[:, None],
+                delta, *_ = np.linalg.lstsq(cols * self.scaling.u_ref / self.scaling.state[:, None],
                                             err[i] / self.scaling.state, rcond=None)
                 if free.sum() >= s.nx:
-                    u[free] += delta * self.scaling.u_max
+                    u[free] += delta * self.scaling.u_ref
                 else:
-                    u += delta * self.scaling.u_max
+                    u += delta * self.scaling.u_ref
                 controls[i] = np.clip(u, -s.u_max, s.u_max).reshape(s.horizon, s.nu)
         states = rollout(self.a, self.b, s.starts, controls)
         return states, controls
