@@ -14,7 +14,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-
 from scipy.optimize import linprog
 
 from planner.dynamics import discrete

@@ -63,12 +63,12 @@ class RefinerSettings:
     convex_loop: bool = False
     prox_final: float = 1e-3  # proximal weight in the final phase (states and slacks)
     prox_final_control: float = 1e-3  # ... on the controls
-    final_solves: int = 4
+    final_eps: tuple[float, ...] = (1e-4, 1e-5)  # OSQP tolerances of the final proximal solves
     step_tol: float = 2e-3  # largest position change (units of L) that counts as converged
     fuel_tol: float = 1e-3  # relative fuel change that counts as converged
     slack_tol: float = 1e-3  # largest slack tolerated in the loop (ADMM accuracy there is eps_loose)
     eps_loose: float = 1e-3  # OSQP tolerance during the SCP loop
-    eps_final: float = 1e-5  # ... for the final solve
+    eps_final: float = 1e-5  # ... for `solve_subproblem`
     infeasible_slack: float = 1e-5  # a final slack above this means no feasible plan was found
     collision_margin: float = 1e-3  # relative margin added to required distances
     candidate_buffer: float = 1.0  # pairs closer than (1 + buffer) * d in an iterate get rows
@@ -168,6 +168,21 @@ class _Layout:
     @property
     def n_core(self) -> int:
         return self.n * self.block
+
+
+def _perpendicular(v: np.ndarray) -> np.ndarray:
+    """(K, d) unit vectors perpendicular to the rows of v (any unit vector where a row is zero)."""
+    k, d = v.shape
+    out = np.zeros((k, d))
+    if d == 2:
+        out[:, 0], out[:, 1] = -v[:, 1], v[:, 0]
+    else:
+        out = np.cross(v, np.array([0.0, 0.0, 1.0]))
+        flat = np.linalg.norm(out, axis=1) < 1e-12 * np.maximum(np.linalg.norm(v, axis=1), 1e-300)
+        out[flat] = np.cross(v[flat], np.array([1.0, 0.0, 0.0]))
+    zero = np.linalg.norm(out, axis=1) < 1e-300
+    out[zero] = np.eye(d)[0]
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
 
 
 class Refiner:
@@ -297,13 +312,17 @@ class Refiner:
             i, j, t = arr.T
             if kind == "pair":
                 diff = pos[i, t] - pos[j, t]
-                fallback = self.scenario.starts[i, :dim] - self.scenario.starts[j, :dim]
+                motion = (self.scenario.goals[i, :dim] - self.scenario.starts[i, :dim]) - (
+                    self.scenario.goals[j, :dim] - self.scenario.starts[j, :dim]
+                )
             else:
                 diff = pos[i, t] - self.obs_c[j]
-                fallback = self.scenario.starts[i, :dim] / self.scaling.length - self.obs_c[j]
-            norm = np.linalg.norm(diff, axis=1)
-            small = norm < 1e-9
-            diff[small] = fallback[small] + 1e-6 * np.eye(dim)[np.arange(small.sum()) % dim]
+                motion = self.scenario.goals[i, :dim] - self.scenario.starts[i, :dim]
+            small = np.linalg.norm(diff, axis=1) < 1e-9
+            if small.any():
+                # Centers coincide (a straight line through an obstacle or another agent): step aside,
+                # perpendicular to the relative motion, rather than back along it.
+                diff[small] = _perpendicular(motion[small])
             out.append(diff / np.linalg.norm(diff, axis=1, keepdims=True))
         return out[0], out[1]
 
@@ -514,9 +533,9 @@ class Refiner:
             # on the controls, tight tolerance and polishing, until a polished solution stops moving. A
             # polished solution is exact for its QP; its fixed point is the optimum of the convex problem
             # (the LP optimum when there are no collision rows).
-            self._qp.update_settings(eps_abs=cfg.eps_final, eps_rel=cfg.eps_final, polishing=True)
             candidates = [self._candidate(z)]
-            for k in range(cfg.final_solves):
+            for k, eps in enumerate(cfg.final_eps):
+                self._qp.update_settings(eps_abs=eps, eps_rel=eps, polishing=True)
                 self._relinearize(z, final=True, first=k == 0)
                 res = self._qp.solve(raise_error=False)
                 osqp_total += res.info.iter
@@ -557,6 +576,36 @@ class Refiner:
             message=message,
             setups=self._setups,
         )
+
+    def solve_subproblem(self, states: np.ndarray, controls: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        """The convex subproblem linearized at (states, controls), with hard constraints and the proximal
+        term nearly off, solved once by OSQP (polished). For cross-checks against a reference formulation.
+        Returns (fuel, states, controls) of the QP solution; the candidate rows are in `pairs`/`obstacle_pairs`."""
+        self._setups = 0
+        z = self._to_z(np.asarray(states, float), np.asarray(controls, float))
+        pairs, obs = self._close_pairs(z, 1 + self.settings.candidate_buffer)
+        self._pairs = np.array(sorted(pairs), dtype=int).reshape(-1, 3)
+        self._obs = np.array(sorted(obs), dtype=int).reshape(-1, 3)
+        z = np.concatenate([z, np.zeros(len(self._pairs) + len(self._obs))])
+        self._setup(z, None)
+        self._relinearize(z, final=True, first=True)
+        for eps in (self.settings.eps_final, 1e-7, 1e-9):  # tighten until polishing succeeds
+            self._qp.update_settings(eps_abs=eps, eps_rel=eps, polishing=True, max_iter=20000)
+            res = self._qp.solve(raise_error=False)
+            if res.info.status_polish == 1:
+                break
+        x, u = self._from_z(res.x)
+        return self._fuel(res.x), x, u
+
+    @property
+    def pairs(self) -> np.ndarray:
+        """(K, 3) candidate agent pairs (i, j, t) of the current pattern."""
+        return self._pairs
+
+    @property
+    def obstacle_pairs(self) -> np.ndarray:
+        """(K, 3) candidate agent-obstacle pairs (i, m, t) of the current pattern."""
+        return self._obs
 
     def _candidate(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, Metrics]:
         states, controls = self._finish(z)

@@ -1,0 +1,254 @@
+"""Command line: `planner sample|solve|evaluate|plot|demo|serve|datagen|train|sweep|report`.
+
+Conventions: `-` means stdin/stdout; bad input prints one line `error: ...` and exits with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from pydantic import ValidationError
+
+from planner.scenario import describe_errors
+
+
+class CliError(Exception):
+    """A user-facing error: printed as one line, no traceback."""
+
+
+def _read_json(path: str) -> Any:
+    try:
+        text = sys.stdin.read() if path == "-" else Path(path).read_text()
+    except OSError as exc:
+        raise CliError(f"{path}: {exc.strerror}") from exc
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise CliError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from exc
+
+
+def _write_json(data: Any, path: str | None) -> None:
+    text = json.dumps(data, indent=None)
+    if path in (None, "-"):
+        sys.stdout.write(text + "\n")
+    else:
+        Path(path).write_text(text + "\n")
+
+
+def _scenario_from(data: Any):
+    from planner.scenario import load_scenario
+
+    if isinstance(data, dict) and "scenario" in data and "agents" not in data:
+        data = data["scenario"]  # accept a plan document too
+    if not isinstance(data, dict):
+        raise CliError("scenario: expected a JSON object")
+    return load_scenario(data)
+
+
+def cmd_sample(args: argparse.Namespace) -> None:
+    from planner.families import sample
+
+    scenarios = [sample(args.family, args.seed + k).model_dump(mode="json") for k in range(args.count)]
+    _write_json(scenarios[0] if args.count == 1 else scenarios, args.output)
+
+
+def _plan_dict(scenario, states, controls, solver: dict | None, extra: dict | None = None) -> dict:
+    from planner.plan import Plan
+
+    return Plan(scenario, states, controls, solver=solver, extra=extra or {}).to_dict()
+
+
+def cmd_solve(args: argparse.Namespace) -> None:
+    from planner.plan import Plan
+    from planner.refiner import RefinerSettings, refine
+
+    scenario = _scenario_from(_read_json(args.scenario))
+    states = controls = None
+    source = "interpolation"
+    if args.init == "mlp":
+        from planner import guess as guess_mod
+
+        g = guess_mod.guess(scenario, model_dir=args.models)
+        states, controls, source = g.states, g.controls, g.source
+    elif args.init != "interpolation":
+        init = Plan.from_dict(_read_json(args.init))
+        if init.scenario.n_agents != scenario.n_agents or init.scenario.horizon != scenario.horizon:
+            raise CliError(f"{args.init}: plan has a different agent count or horizon than the scenario")
+        states, controls, source = init.states, init.controls, args.init
+    settings = RefinerSettings(max_iterations=args.max_iterations, time_limit_s=args.timeout)
+    result = refine(scenario, states, controls, settings)
+    report = result.solver_report() | {"init": source}
+    _write_json(_plan_dict(scenario, result.states, result.controls, report), args.output)
+    m = result.metrics
+    print(
+        f"{result.status.value}: fuel {m.fuel:.6g}, feasible {m.feasible}, {result.iterations} SCP iterations, "
+        f"{result.osqp_iterations} OSQP iterations, {result.timings['total_s'] * 1e3:.1f} ms",
+        file=sys.stderr,
+    )
+
+
+def cmd_evaluate(args: argparse.Namespace) -> None:
+    from planner.plan import Plan
+
+    plan = Plan.from_dict(_read_json(args.plan))
+    from planner.metrics import evaluate
+
+    _write_json(evaluate(plan.scenario, plan.states, plan.controls).to_dict(), args.output)
+
+
+def cmd_plot(args: argparse.Namespace) -> None:
+    from planner.plan import Plan
+    from planner.plotting import save_plan_png
+
+    plan = Plan.from_dict(_read_json(args.plan))
+    save_plan_png(args.output, plan.scenario, plan.states, title=Path(args.plan).name if args.plan != "-" else "")
+    print(f"wrote {args.output}", file=sys.stderr)
+
+
+def cmd_demo(args: argparse.Namespace) -> None:
+    """Solve one sampled scenario of each family from a cold start and print a summary table."""
+    from planner.families import FAMILIES, sample
+    from planner.refiner import refine
+
+    print(f"{'family':8} {'agents':>6} {'status':>10} {'feasible':>8} {'fuel':>10} {'SCP it':>6} {'OSQP it':>7} {'ms':>8}")
+    for family in FAMILIES:
+        s = sample(family, args.seed)
+        r = refine(s)
+        m = r.metrics
+        print(
+            f"{family:8} {s.n_agents:6d} {r.status.value:>10} {str(m.feasible):>8} {m.fuel:10.5g} "
+            f"{r.iterations:6d} {r.osqp_iterations:7d} {r.timings['total_s'] * 1e3:8.1f}"
+        )
+
+
+def cmd_serve(args: argparse.Namespace) -> None:
+    from service.main import serve
+
+    serve(host=args.host, port=args.port)
+
+
+def cmd_datagen(args: argparse.Namespace) -> None:
+    from planner.learning import datagen
+
+    datagen.run(args.family, n=args.n, seed=args.seed, out_dir=args.out, workers=args.workers)
+
+
+def cmd_train(args: argparse.Namespace) -> None:
+    from planner.learning import train
+
+    hidden = [args.width] * args.depth
+    train.train(
+        args.family, data_dir=args.data, out_dir=args.out, hidden=hidden, dropout=args.dropout, seed=args.seed,
+        max_samples=args.max_samples, residual=args.residual, epochs=args.epochs,
+    )
+
+
+def cmd_sweep(args: argparse.Namespace) -> None:
+    from planner.learning import train
+
+    train.sweep(args.family, data_dir=args.data, out=args.out)
+
+
+def cmd_report(args: argparse.Namespace) -> None:
+    from planner.learning import report
+
+    report.build(out=args.out)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="planner", description="Hybrid warm-start planner for spacecraft swarms")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("sample", help="sample a scenario of a family")
+    s.add_argument("family")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--count", type=int, default=1)
+    s.add_argument("-o", "--output", default="-")
+    s.set_defaults(func=cmd_sample)
+
+    s = sub.add_parser("solve", help="refine a plan for a scenario")
+    s.add_argument("scenario")
+    s.add_argument("--init", default="interpolation", help="interpolation | mlp | PLAN.json")
+    s.add_argument("--models", default="models", help="model directory for --init mlp")
+    s.add_argument("--max-iterations", type=int, default=40)
+    s.add_argument("--timeout", type=float, default=None, help="seconds")
+    s.add_argument("-o", "--output", default="-")
+    s.set_defaults(func=cmd_solve)
+
+    s = sub.add_parser("evaluate", help="metrics of a plan")
+    s.add_argument("plan")
+    s.add_argument("-o", "--output", default="-")
+    s.set_defaults(func=cmd_evaluate)
+
+    s = sub.add_parser("plot", help="plot a plan to PNG")
+    s.add_argument("plan")
+    s.add_argument("-o", "--output", required=True)
+    s.set_defaults(func=cmd_plot)
+
+    s = sub.add_parser("demo", help="solve one scenario of each family and print a table")
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(func=cmd_demo)
+
+    s = sub.add_parser("serve", help="run the HTTP service")
+    s.add_argument("--host", default=None)
+    s.add_argument("--port", type=int, default=None)
+    s.set_defaults(func=cmd_serve)
+
+    s = sub.add_parser("datagen", help="generate training data with the refiner")
+    s.add_argument("family")
+    s.add_argument("--n", type=int, required=True)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", required=True)
+    s.add_argument("--workers", type=int, default=None)
+    s.set_defaults(func=cmd_datagen)
+
+    s = sub.add_parser("train", help="train the MLP of a family")
+    s.add_argument("family")
+    s.add_argument("--data", required=True)
+    s.add_argument("--out", required=True)
+    s.add_argument("--depth", type=int, default=4)
+    s.add_argument("--width", type=int, default=100)
+    s.add_argument("--dropout", type=float, default=0.5)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--epochs", type=int, default=None)
+    s.add_argument("--max-samples", type=int, default=None)
+    s.add_argument("--residual", action=argparse.BooleanOptionalAction, default=None)
+    s.set_defaults(func=cmd_train)
+
+    s = sub.add_parser("sweep", help="depth/width sweep (paper Fig. 2)")
+    s.add_argument("family")
+    s.add_argument("--data", required=True)
+    s.add_argument("--out", default="reports/sweep.json")
+    s.set_defaults(func=cmd_sweep)
+
+    s = sub.add_parser("report", help="regenerate reports/paper.md")
+    s.add_argument("--out", default="reports/paper.md")
+    s.set_defaults(func=cmd_report)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        args.func(args)
+    except CliError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except ValidationError as exc:
+        print(f"error: {describe_errors(exc)}", file=sys.stderr)
+        return 2
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,54 @@
+"""Exact discretization against closed forms."""
+
+import numpy as np
+from scipy.integrate import quad_vec
+
+from planner.dynamics import continuous, discrete, rollout
+from planner.families import sample
+from planner.scenario import CWH, DoubleIntegrator, Scenario
+
+
+def _scenario(dynamics, dt):
+    nx = 2 * dynamics.spatial_dim
+    return Scenario(dynamics=dynamics, dt=dt, horizon=3, agents=[{"start": [0] * nx, "goal": [0] * nx}])
+
+
+def test_double_integrator_matches_kinematics():
+    for dim in (2, 3):
+        a, b = discrete(_scenario(DoubleIntegrator(dim=dim), 0.7))
+        eye = np.eye(dim)
+        np.testing.assert_allclose(a, np.block([[eye, 0.7 * eye], [0 * eye, eye]]), atol=1e-14)
+        np.testing.assert_allclose(b, np.vstack([0.7**2 / 2 * eye, 0.7 * eye]), atol=1e-14)
+
+
+def cw_transition(n: float, t: float) -> np.ndarray:
+    """Clohessy-Wiltshire state-transition matrix (x radial, y along-track, z cross-track)."""
+    s, c = np.sin(n * t), np.cos(n * t)
+    return np.array(
+        [
+            [4 - 3 * c, 0, 0, s / n, 2 * (1 - c) / n, 0],
+            [6 * (s - n * t), 1, 0, -2 * (1 - c) / n, (4 * s - 3 * n * t) / n, 0],
+            [0, 0, c, 0, 0, s / n],
+            [3 * n * s, 0, 0, c, 2 * s, 0],
+            [-6 * n * (1 - c), 0, 0, -2 * s, 4 * c - 3, 0],
+            [0, 0, -n * s, 0, 0, c],
+        ]
+    )
+
+
+def test_cwh_matches_clohessy_wiltshire_solution():
+    n, dt = 0.001131, 55.5
+    dyn = CWH(mean_motion=n)
+    a, b = discrete(_scenario(dyn, dt))
+    np.testing.assert_allclose(a, cw_transition(n, dt), rtol=1e-10, atol=1e-12)
+    _, bc = continuous(dyn)
+    b_ref, _ = quad_vec(lambda s: cw_transition(n, dt - s) @ bc, 0, dt, epsabs=1e-13)
+    np.testing.assert_allclose(b, b_ref, rtol=1e-8, atol=1e-10)
+
+
+def test_free_pro_stays_on_its_orbit():
+    s = sample("pro-1", 3)
+    a, b = discrete(s)
+    states = rollout(a, b, s.starts, np.zeros((1, s.horizon, 3)))
+    # a PRO is periodic: after one orbit (T steps) the deputy is back where it started
+    np.testing.assert_allclose(states[0, -1], s.starts[0], atol=1e-9 * np.abs(s.starts).max())
