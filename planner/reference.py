@@ -25,7 +25,7 @@ from planner.scenario import Scenario
 def lp_optimum(scenario: Scenario) -> tuple[float, np.ndarray]:
     """Min-fuel plan ignoring collisions and obstacles, by HiGHS. Returns (fuel, controls (N, T, nu))."""
     a, b = discrete(scenario)
-    n, t, nx, nu = scenario.n_agents, scenario.horizon, scenario.nx, scenario.nu
+    n, t, nu = scenario.n_agents, scenario.horizon, scenario.nu
     # Per agent: x(T) = A^T x0 + sum_k A^(T-1-k) B u(k); variables u+ and u- >= 0.
     g = np.hstack([np.linalg.matrix_power(a, t - 1 - k) @ b for k in range(t)])  # (nx, T*nu)
     fuel, controls = 0.0, np.zeros((n, t, nu))
@@ -134,8 +134,8 @@ def cvxpy_scp(
 
     length = state_scale(scenario)[0]
     fuel_prev = np.inf
-    it = 0
-    for it in range(1, max_iterations + 1):
+    iterations = 0
+    for iterations in range(1, max_iterations + 1):  # noqa: B007 (the count is reported)
         pairs, obs = close_pairs(scenario, states, 1 + buffer)
         fuel, new_states, new_controls, status = cvxpy_subproblem(
             scenario, states, pairs, obs, prox / length**2 * _fuel_unit(scenario), solver=solver, margin=1e-4
@@ -148,7 +148,7 @@ def cvxpy_scp(
         fuel_prev = fuel
     m = evaluate(scenario, states, controls)
     return BaselineResult(
-        states, controls, m.fuel, it, time.perf_counter() - t0, m.feasible, m.relative_violations.max()
+        states, controls, m.fuel, iterations, time.perf_counter() - t0, m.feasible, m.relative_violations.max()
     )
 
 
