@@ -1,0 +1,99 @@
+"""Solver benchmark: our OSQP SCP against a straightforward cvxpy SCP (cvxpy + OSQP defaults) on the same
+seeded instances, cold start. Writes bench/results/solver.json and prints a table.
+
+    python bench/solver.py [--n 50] [--baseline-n 10] [--families di2d-1,di2d-10,pro-1,pro-10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from planner.families import FAMILIES, sample
+from planner.reference import cvxpy_scp
+from planner.refiner import SolverStatus, refine
+
+
+def stats(values) -> dict:
+    v = np.asarray(values, dtype=float)
+    return {"median": float(np.median(v)), "p90": float(np.percentile(v, 90))}
+
+
+def run_family(family: str, n: int, baseline_n: int, seed0: int) -> dict:
+    ours, base = [], []
+    for k in range(n):
+        s = sample(family, seed0 + k)
+        r = refine(s)
+        ours.append(
+            {
+                "seed": seed0 + k,
+                "wall_s": r.timings["total_s"],
+                "iterations": r.iterations,
+                "osqp_iterations": r.osqp_iterations,
+                "fuel": r.metrics.fuel,
+                "max_rel_violation": r.metrics.relative_violations.max(),
+                "ok": r.status == SolverStatus.CONVERGED and r.metrics.feasible,
+            }
+        )
+        if k < baseline_n:
+            b = cvxpy_scp(s)
+            base.append(
+                {"seed": seed0 + k, "wall_s": b.wall_s, "iterations": b.iterations, "fuel": b.fuel,
+                 "feasible": b.feasible, "max_rel_violation": b.max_relative_violation}
+            )
+    paired = ours[: len(base)]
+    result = {
+        "instances": n,
+        "converged_and_feasible": sum(o["ok"] for o in ours),
+        "ours": {key: stats([o[key] for o in ours]) for key in ("wall_s", "iterations", "osqp_iterations", "fuel",
+                                                                  "max_rel_violation")},
+    }
+    if base:
+        result["baseline"] = {
+            "instances": len(base),
+            "feasible": sum(b["feasible"] for b in base),
+            **{key: stats([b[key] for b in base]) for key in ("wall_s", "iterations", "fuel", "max_rel_violation")},
+        }
+        result["speedup_median"] = float(np.median([b["wall_s"] for b in base]) / np.median([o["wall_s"] for o in paired]))
+        result["fuel_ratio_mean"] = float(np.mean([o["fuel"] / b["fuel"] for o, b in zip(paired, base, strict=True)]))
+    return result
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--n", type=int, default=50)
+    p.add_argument("--baseline-n", type=int, default=10, help="instances also run through the cvxpy baseline")
+    p.add_argument("--families", default=",".join(FAMILIES))
+    p.add_argument("--seed", type=int, default=10_000)
+    p.add_argument("--out", default="bench/results/solver.json")
+    args = p.parse_args()
+    out = {
+        "machine": f"{platform.node()} {platform.machine()} {os.cpu_count()} cores, {platform.python_version()}",
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+        "families": {},
+    }
+    print(f"{'family':8} {'ok':>7} {'med ms':>8} {'p90 ms':>8} {'SCP it':>6} {'OSQP it':>7} {'fuel':>9} "
+          f"{'base ms':>8} {'speedup':>7} {'fuel/base':>9}")
+    for family in args.families.split(","):
+        r = run_family(family, args.n, min(args.baseline_n, args.n), args.seed)
+        out["families"][family] = r
+        o, b = r["ours"], r.get("baseline")
+        print(
+            f"{family:8} {r['converged_and_feasible']:3d}/{r['instances']:<3d} {o['wall_s']['median'] * 1e3:8.1f} "
+            f"{o['wall_s']['p90'] * 1e3:8.1f} {o['iterations']['median']:6.1f} {o['osqp_iterations']['median']:7.0f} "
+            f"{o['fuel']['median']:9.5g} "
+            + (f"{b['wall_s']['median'] * 1e3:8.1f} {r['speedup_median']:7.2f} {r['fuel_ratio_mean']:9.4f}" if b else ""),
+            flush=True,
+        )
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
