@@ -68,6 +68,8 @@ class RefinerSettings:
     fuel_tol: float = 1e-3  # relative fuel change that counts as converged
     slack_tol: float = 1e-3  # largest slack tolerated in the loop (ADMM accuracy there is eps_loose)
     eps_loose: float = 1e-3  # OSQP tolerance during the SCP loop
+    eps_tight: float = 1e-4  # ... once the position step falls below switch_step
+    switch_step: float = 1e-2
     eps_final: float = 1e-5  # ... for `solve_subproblem`
     infeasible_slack: float = 1e-5  # a final slack above this means no feasible plan was found
     collision_margin: float = 1e-3  # relative margin added to required distances
@@ -425,7 +427,7 @@ class Refiner:
             if n_obs:
                 vals.append(nu_o[:, k])
         vals.append(np.ones(self._k_rows))
-        margin = 1 + self.settings.collision_margin
+        margin = 1 + self._margin
         lo_pairs = np.full(n_pairs, self.d_agent * margin)
         if n_obs:
             m = self._obs[:, 1]
@@ -480,6 +482,7 @@ class Refiner:
             controls = controls_from_states(self.scenario, states)
         z = self._to_z(np.asarray(states, float), np.asarray(controls, float))
         self._setups = 0
+        self._margin = cfg.collision_margin
         pairs, obs = self._close_pairs(z, 1 + cfg.candidate_buffer)
         self._pairs = np.array(sorted(pairs), dtype=int).reshape(-1, 3)
         self._obs = np.array(sorted(obs), dtype=int).reshape(-1, 3)
@@ -492,6 +495,7 @@ class Refiner:
         status = SolverStatus.CONVERGED
         message = ""
         fuel_prev = np.inf
+        eps = cfg.eps_loose
         # Without collision rows the problem is convex: the final solve alone is exact.
         for it in range(1, cfg.max_iterations + 1 if (self._k_rows or cfg.convex_loop) else 1):
             if cfg.time_limit_s is not None and time.perf_counter() - t_start > cfg.time_limit_s:
@@ -524,6 +528,9 @@ class Refiner:
                 break
             else:
                 self._relinearize(z)
+            if step <= cfg.switch_step and eps > cfg.eps_tight:
+                eps = cfg.eps_tight  # the iterate settles: a tighter tolerance stops ADMM jitter
+                self._qp.update_settings(eps_abs=eps, eps_rel=eps)
         else:
             if self._k_rows:
                 status = SolverStatus.MAX_ITERATIONS
@@ -550,6 +557,19 @@ class Refiner:
                 candidates.append(self._candidate(z))
                 if res.info.status_polish == 1 and step <= 1e-7 * self.scaling.w_max:
                     break
+            if self._k_rows and not any(c[2].feasible for c in candidates):
+                # ADMM residuals exceeded the margin: one more solve about the best candidate, wider margin.
+                best = min(candidates, key=lambda c: c[2].relative_violations.max())
+                zb = np.concatenate([self._to_z(best[0], best[1]), np.zeros(self._k_rows)])
+                self._margin = 10 * cfg.collision_margin
+                self._qp.update_settings(eps_abs=cfg.final_eps[-1], eps_rel=cfg.final_eps[-1], polishing=True)
+                self._relinearize(zb, final=True)
+                res = self._qp.solve(raise_error=False)
+                osqp_total += res.info.iter
+                if res.x is not None and np.all(np.isfinite(res.x)):
+                    candidates.append(self._candidate(res.x))
+                    history.append(IterationRecord(len(history) + 1, self._fuel(res.x), self._max_slack(res.x), float("nan"),
+                                                   res.info.iter, f"{res.info.status} (repair, wider margin)"))
         else:
             candidates = [self._candidate(z)]
         t_solve = time.perf_counter() - t_start - t_setup
@@ -582,6 +602,7 @@ class Refiner:
         term nearly off, solved once by OSQP (polished). For cross-checks against a reference formulation.
         Returns (fuel, states, controls) of the QP solution; the candidate rows are in `pairs`/`obstacle_pairs`."""
         self._setups = 0
+        self._margin = self.settings.collision_margin
         z = self._to_z(np.asarray(states, float), np.asarray(controls, float))
         pairs, obs = self._close_pairs(z, 1 + self.settings.candidate_buffer)
         self._pairs = np.array(sorted(pairs), dtype=int).reshape(-1, 3)
