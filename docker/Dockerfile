@@ -1,4 +1,3 @@
-# syntax=docker/dockerfile:1
 # swarm-planner service image (multi-stage, CPU torch).
 #
 # Build context is the repository root:

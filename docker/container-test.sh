@@ -70,7 +70,7 @@ cleanup() {
             podman logs --tail 40 "$NAME" >&2 2>&1 || true
         fi
         podman stop -t 5 "$NAME" >/dev/null 2>&1 || true
-        podman rm -f "$NAME" >/dev/null 2>&1 || true
+        podman rm -f -v "$NAME" >/dev/null 2>&1 || true
         log "container $NAME removed"
     fi
     exit $rc
