@@ -61,7 +61,8 @@ def test_limits_on_agents_and_horizon():
 
 
 def test_overlapping_starts_and_obstacles_rejected():
-    errs = errors_of(with_(agents=[{"start": [0, 0, 0, 0], "goal": [1, 1, 0, 0]}, {"start": [0.1, 0, 0, 0], "goal": [0, 1, 0, 0]}]))
+    close = [{"start": [0, 0, 0, 0], "goal": [1, 1, 0, 0]}, {"start": [0.1, 0, 0, 0], "goal": [0, 1, 0, 0]}]
+    errs = errors_of(with_(agents=close))
     assert "agents.1.start" in errs and "agent 0" in errs["agents.1.start"]
     errs = errors_of(with_(obstacles=[{"center": [1.0, 1.05], "radius": 0.1}]))
     assert "agents.0.goal" in errs and "obstacle 0" in errs["agents.0.goal"]

@@ -147,3 +147,32 @@ def baseline_maps(sig: dict, kind: str = "min_energy") -> tuple[np.ndarray, np.n
 def baseline_states(starts: np.ndarray, goals: np.ndarray, phi0: np.ndarray, phit: np.ndarray) -> np.ndarray:
     """starts, goals (..., N, nx) -> baseline states (..., N, T+1, nx)."""
     return np.einsum("tij,...nj->...nti", phi0, starts) + np.einsum("tij,...nj->...nti", phit, goals)
+
+
+@lru_cache(maxsize=32)
+def _control_cached(model: str, dim: int, mean_motion: float | None, dt: float, horizon: int):
+    nx, t = 2 * dim, horizon
+    a, b = _discrete_cached(model, dim, mean_motion, dt)
+    g = control_to_final(a, b, t)  # (nx, T nu); column block k acts on u(k)
+    g_pinv = np.linalg.pinv(g)
+    a_pow = [np.eye(nx)]
+    for _ in range(t):
+        a_pow.append(a @ a_pow[-1])
+    k_me = np.hstack([-g_pinv @ a_pow[t], g_pinv])  # u_me = k_me [x0; xT]
+    proj = np.eye(t * dim) - g_pinv @ g  # onto controls that leave x(T) unchanged
+    psi = np.zeros((t + 1, nx, t * dim))
+    for s in range(1, t + 1):
+        psi[s] = a @ psi[s - 1]
+        psi[s][:, (s - 1) * dim : s * dim] = b
+    phi0 = np.stack(a_pow)  # (T+1, nx, nx)
+    return k_me, proj, phi0, psi
+
+
+def control_maps(sig: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Linear maps of the dynamics layer, controls stacked time-major (u(0), ..., u(T-1)) per agent:
+
+    k_me (T nu, 2 nx): minimum-energy controls u_me = k_me [x0; xT] (exactly meet both boundary states);
+    proj (T nu, T nu): projection onto control changes that keep x(T); phi0 (T+1, nx, nx), psi (T+1, nx, T nu):
+    states x(t) = phi0[t] x0 + psi[t] u.
+    """
+    return _control_cached(sig["dynamics"], sig["dim"], sig["mean_motion"], float(sig["dt"]), sig["horizon"])

@@ -9,8 +9,12 @@ Artifact layout, `models/<name>/`:
                        code version.
 
 Network: input x (F,) standardized -> [Linear, ReLU, Dropout] x depth -> Linear -> y (standardized).
-Output y, de-standardized, is the residual of the interior states t = 1..T-1 from a baseline (none,
-`interpolation` or `min_energy`), laid out agent-major, then step, then state component. Structure
+Output "states" (the paper): y, de-standardized, is the interior states t = 1..T-1 or their residual from
+a baseline (`interpolation` or `min_energy`), agent-major, then step, then state component; controls
+are then the least-squares fit of the dynamics. Output "controls" (ours, a fixed linear dynamics layer):
+y is a control change delta (T*nu per agent, time-major) added to the minimum-energy controls after
+projection onto the changes that keep x(T): u = u_me + P delta; states are the exact rollout of u, so
+the plan meets the dynamics and both boundary states by construction. Structure
 `joint` maps the whole scenario's features to every agent's states; `per_agent` maps one agent's
 6*dim features to that agent's states and is applied to each agent (for obstacle-free families).
 """
@@ -27,6 +31,7 @@ from planner.learning.features import (
     baseline_maps,
     baseline_states,
     boundary_from_features,
+    control_maps,
     discrete_for,
     n_agent_features,
 )
@@ -88,6 +93,7 @@ class LoadedModel:
     phit: np.ndarray | None = field(default=None, repr=False)
     a: np.ndarray = field(default=None, repr=False)
     b_pinv: np.ndarray = field(default=None, repr=False)
+    maps: tuple | None = field(default=None, repr=False)  # control_maps(signature) for output "controls"
 
     @property
     def family(self) -> str:
@@ -112,6 +118,48 @@ class LoadedModel:
                 np.maximum(h, 0.0, out=h)
         return h.astype(np.float64) * self.y_std + self.y_mean
 
+    @property
+    def output(self) -> str:
+        return self.card["architecture"].get("output", "states")
+
+    def predict(self, feats: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Scenario features (B, F) -> states (B, N, T+1, nx) with pinned boundaries, controls (B, N, T, nu)."""
+        if self.output == "controls":
+            return self._predict_controls(feats)
+        states = self.predict_states(feats)
+        return states, self.controls(states)
+
+    def _raw(self, feats: np.ndarray) -> np.ndarray:
+        sig = self.signature
+        n, dim = sig["n_agents"], sig["dim"]
+        bsz = feats.shape[0]
+        if self.structure == "per_agent":
+            per = feats[:, : n * n_agent_features(dim)].reshape(bsz * n, n_agent_features(dim))
+            return self.forward(per).reshape(bsz, n, -1)
+        return self.forward(feats).reshape(bsz, n, -1)
+
+    def _predict_controls(self, feats: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        sig = self.signature
+        n, dim, t = sig["n_agents"], sig["dim"], sig["horizon"]
+        feats = np.atleast_2d(feats)
+        starts, goals = boundary_from_features(feats, n, dim)
+        k_me_t, proj_t, phi0_t, psi_t = self._flat_maps()
+        delta = self._raw(feats)  # (B, N, T nu)
+        u = np.concatenate([starts, goals], axis=-1) @ k_me_t + delta @ proj_t
+        states = (starts @ phi0_t + u @ psi_t).reshape(feats.shape[0], n, t + 1, 2 * dim)
+        states[:, :, 0] = starts
+        states[:, :, -1] = goals
+        return states, u.reshape(feats.shape[0], n, t, dim)
+
+    def _flat_maps(self):
+        """The dynamics layer as right-multiplied matrices (cached): k_me^T, P^T, Phi0^T, Psi^T."""
+        if getattr(self, "_flat", None) is None:
+            k_me, proj, phi0, psi = self.maps
+            nx = phi0.shape[1]
+            self._flat = (np.ascontiguousarray(k_me.T), np.ascontiguousarray(proj.T),
+                          np.ascontiguousarray(phi0.reshape(-1, nx).T), np.ascontiguousarray(psi.reshape(-1, psi.shape[2]).T))
+        return self._flat
+
     def predict_states(self, feats: np.ndarray) -> np.ndarray:
         """Scenario features (B, F) -> states (B, N, T+1, nx), boundary states pinned."""
         sig = self.signature
@@ -119,12 +167,10 @@ class LoadedModel:
         nx = 2 * dim
         feats = np.atleast_2d(feats)
         bsz = feats.shape[0]
+        if self.output == "controls":
+            return self._predict_controls(feats)[0]
         starts, goals = boundary_from_features(feats, n, dim)  # (B, N, nx)
-        if self.structure == "per_agent":
-            per = feats[:, : n * n_agent_features(dim)].reshape(bsz * n, n_agent_features(dim))
-            out = self.forward(per).reshape(bsz, n, t - 1, nx)
-        else:
-            out = self.forward(feats).reshape(bsz, n, t - 1, nx)
+        out = self._raw(feats).reshape(bsz, n, t - 1, nx)
         states = np.empty((bsz, n, t + 1, nx))
         if self.phi0 is not None:
             base = baseline_states(starts, goals, self.phi0[1:-1], self.phit[1:-1])
@@ -159,6 +205,7 @@ def load(path: str | Path) -> LoadedModel:
     if residual:
         phi0, phit = baseline_maps(sig, residual)
     a, b = discrete_for(sig)
+    maps = control_maps(sig) if card["architecture"].get("output", "states") == "controls" else None
     return LoadedModel(
         name=card["name"],
         path=str(path),
@@ -172,4 +219,5 @@ def load(path: str | Path) -> LoadedModel:
         phit=phit,
         a=a,
         b_pinv=np.linalg.pinv(b),
+        maps=maps,
     )

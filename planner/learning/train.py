@@ -24,6 +24,7 @@ from planner.learning import datagen
 from planner.learning.features import (
     baseline_maps,
     baseline_states,
+    control_maps,
     feature_layout,
     n_agent_features,
     signature,
@@ -55,6 +56,38 @@ def _targets(arrays: dict, sig: dict, residual: str | None) -> np.ndarray:
     return interior - base
 
 
+def _prepare(arrays: dict, sig: dict, residual: str | None, output: str) -> tuple[np.ndarray, dict]:
+    """Network targets y (K, ...) and, for output "controls", the per-agent aux arrays of the loss."""
+    k = len(arrays["seed"])
+    if output == "states":
+        return _targets(arrays, sig, residual).reshape(k, -1), {}
+    if output != "controls":
+        raise ValueError(f"output: unknown {output!r}; choose states or controls")
+    k_me, _, phi0, psi = control_maps(sig)
+    states = arrays["states"]
+    n = states.shape[1]
+    x0, xt = states[:, :, 0], states[:, :, -1]
+    u_me = np.concatenate([x0, xt], axis=-1) @ k_me.T  # (K, N, T nu)
+    s_me = np.einsum("tij,knj->knti", phi0[1:-1], x0) + np.einsum("tij,knj->knti", psi[1:-1], u_me)
+    u_gt = arrays["controls"].reshape(k, n, -1)
+    aux = {"s_me": s_me.reshape(k, n, -1), "s_gt": states[:, :, 1:-1].reshape(k, n, -1), "u_me": u_me, "u_gt": u_gt}
+    return (u_gt - u_me).reshape(k, -1), aux
+
+
+def _loss_scale(rows: np.ndarray, width: int, dim: int) -> np.ndarray:
+    """Per-entry std of per-agent rows (..., steps*width), floored per quantity (positions / velocities or
+    control axes together) at 1e-3 of that quantity's largest std, so constant entries (e.g. z) stay finite."""
+    std = rows.reshape(-1, rows.shape[-1]).std(axis=0).reshape(-1, width)
+    groups = [slice(0, dim), slice(dim, 2 * dim)] if width == 2 * dim else [slice(0, width)]
+    for g in groups:
+        std[:, g] = np.maximum(std[:, g], 1e-3 * max(float(std[:, g].max()), 1e-300))
+    return std.reshape(-1)
+
+
+def _aux_rows(aux: dict) -> dict:
+    return {k: v.reshape(-1, 1, v.shape[-1]) for k, v in aux.items()}
+
+
 def _per_agent(x: np.ndarray, y: np.ndarray, n: int, dim: int) -> tuple[np.ndarray, np.ndarray]:
     f = n_agent_features(dim)
     return x[:, : n * f].reshape(-1, f), y.reshape(x.shape[0] * n, -1)
@@ -77,9 +110,8 @@ def evaluate_split(model, arrays: dict) -> dict:
 
     assert isinstance(model, LoadedModel)
     dim = model.signature["dim"]
-    pred = model.predict_states(arrays["features"])
+    pred, controls = model.predict(arrays["features"])
     err = state_errors(pred, arrays["states"], dim)
-    controls = model.controls(pred)
     dt = model.signature["dt"]
     fuel = np.abs(controls).sum(axis=(1, 2, 3)) * dt
     out = {"n": int(len(pred))}
@@ -119,8 +151,16 @@ def fit(
     weight_decay: float = 0.0,
     max_minutes: float | None = None,
     progress: bool = False,
+    aux_tr: dict | None = None,
+    aux_va: dict | None = None,
+    head: dict | None = None,
 ) -> tuple[object, dict, dict]:
-    """Train one network on standardized data; returns (net, norm, history) with the best-validation weights."""
+    """Train one network on standardized data; returns (net, norm, history) with the best-validation weights.
+
+    Without `head` the loss is the MSE of the standardized outputs. With `head` (output "controls") the
+    outputs are control changes delta, and the loss is the MSE of the resulting standardized interior
+    states plus the MSE of the resulting standardized controls (see `_controls_head`).
+    """
     import torch
 
     torch.manual_seed(seed)
@@ -128,9 +168,10 @@ def fit(
     torch.use_deterministic_algorithms(True)
     x_mean, x_std = x_tr.mean(axis=0), x_tr.std(axis=0)
     y_mean, y_std = y_tr.mean(axis=0), y_tr.std(axis=0)
-    # Constant inputs (e.g. the zero accelerations, di2d-1's fixed ends) get std 1; tiny output spreads a floor.
+    # Constant inputs (e.g. the zero accelerations, di2d-1's fixed ends) get std 1, so they stay 0. Constant
+    # outputs (e.g. the z axis of in-plane PRO transfers) get a tiny std, so the network cannot move them.
     x_std = np.where(x_std > 1e-12 * (1 + np.abs(x_mean)), x_std, 1.0)
-    y_std = np.where(y_std > 1e-12 * (1 + np.abs(y_mean).max()), y_std, 1.0)
+    y_std = np.maximum(y_std, 1e-4 * max(float(y_std.max()), 1e-300))
     norm = {"x_mean": x_mean, "x_std": x_std, "y_mean": y_mean, "y_std": y_std}
 
     def t(a):
@@ -138,6 +179,26 @@ def fit(
 
     xt, yt = t((x_tr - x_mean) / x_std), t((y_tr - y_mean) / y_std)
     xv, yv = t((x_va - x_mean) / x_std), t((y_va - y_mean) / y_std)
+    if head is not None:
+        hm, hp = t(head["m"]), t(head["p"])
+        hs, hu = t(head["s_std"]), t(head["u_std"])
+        ym, ys = t(y_mean), t(y_std)
+        tnu = hp.shape[0]
+        at = {k: t(v) for k, v in aux_tr.items()}
+        av = {k: t(v) for k, v in aux_va.items()}
+
+    def loss_fn(out, idx, aux, target):
+        if head is None:
+            return torch.mean((out - target) ** 2)
+        delta = (out * ys + ym).reshape(-1, tnu)
+        s_me, s_gt, u_me, u_gt = (aux[k][idx].reshape(-1, aux[k].shape[-1]) for k in ("s_me", "s_gt", "u_me", "u_gt"))
+        states = s_me + delta @ hm.T
+        u = u_me + delta @ hp.T
+        loss = torch.mean(((states - s_gt) / hs) ** 2) + torch.mean(((u - u_gt) / hu) ** 2)
+        if head.get("fuel_weight"):
+            loss = loss + head["fuel_weight"] * torch.mean(torch.abs(u)) / head["fuel_scale"]
+        return loss
+
     net = build_torch(x_tr.shape[1], y_tr.shape[1], list(hidden), dropout)
     opt = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=weight_decay)
     gen = torch.Generator().manual_seed(seed)
@@ -152,13 +213,13 @@ def fit(
         for i in range(0, len(xt), batch_size):
             idx = perm[i : i + batch_size]
             opt.zero_grad(set_to_none=True)
-            loss = torch.mean((net(xt[idx]) - yt[idx]) ** 2)
+            loss = loss_fn(net(xt[idx]), idx, at if head is not None else None, yt[idx])
             loss.backward()
             opt.step()
-            total += float(loss) * len(idx)
+            total += float(loss.detach()) * len(idx)
         net.eval()
         with torch.inference_mode():
-            val = float(torch.mean((net(xv) - yv) ** 2))
+            val = float(loss_fn(net(xv), slice(None), av if head is not None else None, yv))
         hist["train"].append(total / len(xt))
         hist["val"].append(val)
         if val < best[0]:
@@ -198,6 +259,7 @@ def train(
     seed: int = 0,
     residual: str | None = None,
     structure: str = "joint",
+    output: str = "states",
     lr: float = 1e-3,
     batch_size: int = 256,
     max_epochs: int = 300,
@@ -212,6 +274,8 @@ def train(
     max_minutes: float | None = 30.0,
     command: str | None = None,
     save_model: bool = True,
+    own_data: str = "split",
+    fuel_weight: float = 0.0,
 ) -> dict:
     """Train a model for `family` from the dataset in `data_dir`; write it to `out_dir`; return its card.
 
@@ -220,40 +284,59 @@ def train(
     the agents; obstacle-free families only). extra_data: [(family, dir)] of per-agent-compatible datasets
     whose agents are added to a per_agent model's training split (e.g. pro-1 data for pro-10).
     limit: use only the first `limit` attempted instances (dataset-size study).
+    fuel_weight: output "controls" only; adds fuel_weight * mean|u| / mean|u_gt| to the loss (the optimum's
+    own objective), which counters the fuel inflation of imitating bang-bang controls.
+    own_data: "split" (70/15/15 by seed hash) or "test" (the family's own instances only test the model,
+    which then trains on extra_data alone; for pro-10, whose cold solves cost minutes each).
     """
     from planner.learning.model import load
 
     _set_threads(threads)
     t_start = time.perf_counter()
     arrays, extra, reports = _load_sources(family, data_dir, extra_data, policy, limit)
-    if len(arrays["seed"]) < 10:
+    if len(arrays["seed"]) < (1 if own_data == "test" else 10):
         raise ValueError(f"data: only {len(arrays['seed'])} accepted instances in {data_dir}")
+    if own_data == "test" and not extra_data:
+        raise ValueError("own_data: 'test' needs extra_data to train on")
     sc = sample(family, int(arrays["seed"][0]))
     sig = signature(sc)
     n, dim, t = sig["n_agents"], sig["dim"], sig["horizon"]
     if structure == "per_agent" and sig["n_obstacles"]:
         raise ValueError("structure: per_agent needs an obstacle-free family")
-    split = split_of(arrays["seed"])
+    if output == "controls":
+        residual = "min_energy"
+    split = split_of(arrays["seed"]) if own_data == "split" else np.full(len(arrays["seed"]), 2)
     x = arrays["features"]
-    y = _targets(arrays, sig, residual).reshape(len(x), -1)
-    parts = {s: (x[split == s], y[split == s]) for s in (0, 1, 2)}
+    y, aux = _prepare(arrays, sig, residual, output)
+    parts = {s: (x[split == s], y[split == s], {k: v[split == s] for k, v in aux.items()}) for s in (0, 1, 2)}
     if structure == "per_agent":
-        parts = {s: _per_agent(*parts[s], n, dim) for s in parts}
+        parts = {s: (*_per_agent(*parts[s][:2], n, dim), _aux_rows(parts[s][2])) for s in parts}
         for fam, a in extra:
             esig = signature(sample(fam, int(a["seed"][0])))
             if esig["dim"] != dim or esig["horizon"] != t or esig["dynamics"] != sig["dynamics"]:
                 raise ValueError(f"extra_data: {fam} does not share {family}'s dynamics/horizon")
             es = split_of(a["seed"])
-            ey = _targets(a, esig, residual).reshape(len(a["seed"]), -1)
+            ey, eaux = _prepare(a, esig, residual, output)
             for s in (0, 1):  # extra data only ever trains/validates; the test split is the family's own
                 ex_, ey_ = _per_agent(a["features"][es == s], ey[es == s], esig["n_agents"], dim)
-                parts[s] = (np.concatenate([parts[s][0], ex_]), np.concatenate([parts[s][1], ey_]))
+                ea = _aux_rows({k: v[es == s] for k, v in eaux.items()})
+                merged = {k: np.concatenate([parts[s][2][k], ea[k]]) for k in ea}
+                parts[s] = (np.concatenate([parts[s][0], ex_]), np.concatenate([parts[s][1], ey_]), merged)
+    head = None
+    if output == "controls":
+        _, proj, _, psi = control_maps(sig)
+        m = np.concatenate(list(psi[1:-1]), axis=0) @ proj  # interior states per unit delta
+        tr_aux = parts[0][2]
+        head = {"m": m, "p": proj, "s_std": _loss_scale(tr_aux["s_gt"], 2 * dim, dim),
+                "u_std": _loss_scale(tr_aux["u_gt"], dim, dim), "fuel_weight": fuel_weight,
+                "fuel_scale": float(np.abs(tr_aux["u_gt"]).mean())}
     sizes = {k: int((split == s).sum()) for k, s in (("train", 0), ("val", 1), ("test", 2))}
     sizes["train_rows"] = int(len(parts[0][0]))
     sizes["val_rows"] = int(len(parts[1][0]))
-    net, norm, hist = fit(*parts[0], *parts[1], hidden=tuple(hidden), dropout=dropout, seed=seed, lr=lr,
+    net, norm, hist = fit(*parts[0][:2], *parts[1][:2], hidden=tuple(hidden), dropout=dropout, seed=seed, lr=lr,
                           batch_size=batch_size, max_epochs=max_epochs, patience=patience,
-                          weight_decay=weight_decay, max_minutes=max_minutes, progress=True)
+                          weight_decay=weight_decay, max_minutes=max_minutes, progress=True,
+                          aux_tr=parts[0][2] if head else None, aux_va=parts[1][2] if head else None, head=head)
     name = name or Path(out_dir).name
     card = {
         "name": name,
@@ -271,6 +354,7 @@ def train(
             "activation": "relu",
             "dropout": dropout,
             "residual": residual,
+            "output": output,
             "parameters": int(sum(p.numel() for p in net.parameters())),
         },
         "features": {
@@ -285,7 +369,11 @@ def train(
             "layout": f"[{'1 (each agent)' if structure == 'per_agent' else n} agent][t=1..{t - 1}][state: "
             f"{dim} positions then {dim} velocities], row-major; t=0 and t={t} pinned to the boundary states",
             "residual_of": residual,
-            "loss": "MSE of the standardized targets (positions and velocities)",
+            "output": output,
+            "loss": "MSE of the standardized targets (positions and velocities)" if output == "states" else
+            "MSE of the standardized interior states (positions and velocities) + MSE of the standardized "
+            "controls, through the fixed dynamics layer u = u_me + P delta, x = rollout(u)"
+            + (f" + {fuel_weight} * mean|u| / mean|u_gt|" if fuel_weight else ""),
         },
         "normalization": {
             "inputs": "x_std = (x - norm.x_mean) / norm.x_std (tensors in model.safetensors; std 1 for constants)",
@@ -296,6 +384,7 @@ def train(
         "training": {
             "optimizer": "adam", "lr": lr, "batch_size": batch_size, "max_epochs": max_epochs,
             "patience": patience, "weight_decay": weight_decay, "seed": seed, "threads": threads,
+            "fuel_weight": fuel_weight,
             "epochs": hist["epochs"], "best_epoch": hist["best_epoch"], "stopped": hist["stopped"],
             "best_val_loss": hist["best_val"], "train_s": hist["train_s"],
             "loss_curve": {"train": [round(v, 6) for v in hist["train"]], "val": [round(v, 6) for v in hist["val"]]},
@@ -305,8 +394,10 @@ def train(
             "accept_policy": policy,
             "limit": limit,
             "dataset_size": int(len(arrays["seed"])),
-            "split": {"fractions": list(SPLIT), "by": "hash of scenario seed (planner.learning.train.split_of)",
-                      **sizes},
+            "split": {"fractions": list(SPLIT) if own_data == "split" else "own data: test only; extra data: "
+                      "train/val by hash (its test hash-split unused)",
+                      "by": "hash of scenario seed (planner.learning.train.split_of)", **sizes},
+            "own_data": own_data,
         },
         "code_version": datagen.git_commit(),
         "command": command,
@@ -324,15 +415,19 @@ def train(
     card["metrics"] = metrics
     card["training"]["total_s"] = time.perf_counter() - t_start
     (tmp_dir / "card.json").write_text(json.dumps(card, indent=2) + "\n")
+    if save_model:
+        annotate(tmp_dir)
     log.info("trained %s: %s", name, json.dumps(metrics.get("test", {})))
-    return card
+    return json.loads((tmp_dir / "card.json").read_text())
 
 
 def export_test_split(family: str, data_dir: str | Path, out_path: str | Path | None = None, k: int = 200,
-                      policy: str = "near") -> dict:
-    """Write the first k test-split instances (by seed) of a dataset, float32 + scenario JSON, to tests/data."""
+                      policy: str = "near", all_splits: bool = False) -> dict:
+    """Write the first k test-split instances (by seed) of a dataset, float32 + scenario JSON, to tests/data.
+
+    all_splits: take every instance (for a family whose data only ever tests, e.g. pro-10)."""
     arrays, report = datagen.load(data_dir, policy=policy)
-    test = split_of(arrays["seed"]) == 2
+    test = (split_of(arrays["seed"]) == 2) | all_splits
     idx = np.nonzero(test)[0][:k]
     out_path = Path(out_path or TEST_SPLIT_DIR / f"{family}.npz")
     out_path.parent.mkdir(parents=True, exist_ok=True)
@@ -401,10 +496,59 @@ def sweep(
                 "parameters": card["architecture"]["parameters"],
             })
             results.update(dropout=dropout, seed=seed, max_epochs=max_epochs, patience=patience,
-                           dataset_size=card["data"]["dataset_size"], residual=residual)
+                           dataset_size=card["data"]["dataset_size"], residual=residual,
+                           reduced=set(depths) != set(range(3, 13)) or min(widths) > 10 or max(widths) < 200
+                           or len(widths) < 5)
             out.parent.mkdir(parents=True, exist_ok=True)
             out.write_text(json.dumps(results, indent=2) + "\n")
     return results
+
+def annotate(model_path: str | Path, split_path: str | Path | None = None) -> dict | None:
+    """Record a model's metrics on its family's committed test split in its card (checked by the tests)."""
+    from planner.learning.model import load
+
+    model_path = Path(model_path)
+    card_path = model_path / "card.json"
+    card = json.loads(card_path.read_text())
+    path = Path(split_path or TEST_SPLIT_DIR / f"{card['family']}.npz")
+    if not path.exists():
+        return None
+    split = load_test_split(card["family"], path)
+    got = evaluate_split(load(model_path), {k: split[k] for k in ("features", "states", "fuel")})
+    got["split_file"] = f"tests/data/{path.name}"
+    got["seeds"] = [int(split["seed"][0]), int(split["seed"][-1])]
+    card["metrics"]["committed_test_split"] = got
+    card_path.write_text(json.dumps(card, indent=2) + "\n")
+    return got
+
+
+def annotate_all(model_dir: str | Path = "models") -> None:
+    for card in sorted(Path(model_dir).glob("*/card.json")):
+        annotate(card.parent)
+
+
+def sweep_main(argv: list[str] | None = None) -> int:
+    """`planner sweep FAMILY --data DIR [--out reports/sweep.json] [--depths 3,4,...] [--widths 10,...]`."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="planner sweep")
+    ap.add_argument("family")
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--out", default="reports/sweep.json")
+    ap.add_argument("--depths", default="3,4,6,8,10,12")
+    ap.add_argument("--widths", default="10,25,50,100,150,200")
+    ap.add_argument("--dropout", type=float, default=0.5)
+    ap.add_argument("--max-epochs", type=int, default=150)
+    ap.add_argument("--patience", type=int, default=15)
+    ap.add_argument("--limit", type=int, default=None)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    res = sweep(args.family, args.data, args.out, depths=tuple(int(v) for v in args.depths.split(",")),
+                widths=tuple(int(v) for v in args.widths.split(",")), dropout=args.dropout,
+                max_epochs=args.max_epochs, patience=args.patience, limit=args.limit, threads=args.threads)
+    print(json.dumps(min(res["points"], key=lambda p: p["val_mse"])))
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -422,6 +566,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--residual", choices=["none", "interpolation", "min_energy"], default="none")
     ap.add_argument("--structure", choices=["joint", "per_agent"], default="joint")
+    ap.add_argument("--output", choices=["states", "controls"], default="states")
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--batch-size", type=int, default=256)
     ap.add_argument("--max-epochs", type=int, default=300)
@@ -433,15 +578,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--role", default="default", choices=["default", "baseline", "study"])
     ap.add_argument("--max-minutes", type=float, default=30.0)
+    ap.add_argument("--own-data", choices=["split", "test"], default="split")
+    ap.add_argument("--fuel-weight", type=float, default=0.0)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     card = train(
         args.family, args.data, args.out, hidden=tuple(int(h) for h in args.hidden.split(",")),
         dropout=args.dropout, seed=args.seed, residual=None if args.residual == "none" else args.residual,
-        structure=args.structure, lr=args.lr, batch_size=args.batch_size, max_epochs=args.max_epochs,
+        structure=args.structure, output=args.output, lr=args.lr, batch_size=args.batch_size, max_epochs=args.max_epochs,
         patience=args.patience, weight_decay=args.weight_decay, limit=args.limit, policy=args.accept,
         extra_data=[tuple(e.split("=", 1)) for e in args.extra_data], threads=args.threads, role=args.role,
-        max_minutes=args.max_minutes,
+        max_minutes=args.max_minutes, own_data=args.own_data, fuel_weight=args.fuel_weight,
         command="planner train " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])),
     )
     print(json.dumps(card["metrics"], indent=2))
@@ -450,3 +597,4 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+

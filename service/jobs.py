@@ -1,0 +1,285 @@
+"""Plan jobs: admission to the bounded queue, dispatch to the worker slots, cancel, timeout, restart recovery.
+
+A job is written to the store as ``queued`` before the 202 answer leaves, so an accepted plan is never
+lost: on startup, jobs left ``queued`` are run again and jobs left ``running`` (the service died under
+them) are marked ``failed`` with the reason. On a graceful shutdown running jobs go back to ``queued``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import time
+import uuid
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from service import jsonio, worker
+from service.metrics import ServiceMetrics
+from service.pool import RefinePool, WorkerDied, WorkerSlot, WorkerTimeout
+from service.store import TERMINAL, JobStore
+
+log = logging.getLogger("service.jobs")
+
+# Refinement stops itself (solver status time_limit, best iterate kept) at this share of the job
+# timeout; the worker is killed at the timeout itself.
+SOFT_LIMIT_SHARE = 0.75
+RESTART_REASON = "interrupted by restart: the service stopped while this plan was being refined"
+
+
+class QueueFull(Exception):
+    def __init__(self, inflight: int, capacity: int, retry_after: int):
+        super().__init__(f"queue full: {inflight} plans in flight (limit {capacity}); retry after {retry_after} s")
+        self.retry_after = retry_after
+
+
+@dataclass(eq=False)
+class Job:
+    id: str
+    scenario: dict[str, Any]  # JSON-ready, defaults resolved
+    options: dict[str, Any]  # warm_start, max_iterations, timeout_s (resolved)
+    init_states: np.ndarray | None
+    init_controls: np.ndarray | None
+    guess_ms: float
+    persist: bool = True
+    created: float = field(default_factory=time.time)
+    status: str = "queued"
+    started: float | None = None
+    finished: float | None = None
+    refined: bytes | None = None  # encoded refined section once succeeded
+    error: str | None = None
+    failure: str | None = None  # why it failed: "timeout", "worker", "error", "shutdown"
+    cancel_requested: bool = False
+    slot: WorkerSlot | None = None
+    done: asyncio.Event = field(default_factory=asyncio.Event)
+
+    def timings(self) -> dict[str, float | None]:
+        end = self.finished
+        queue_ms = ((self.started or end) - self.created) * 1e3 if (self.started or end) else None
+        refine_ms = (end - self.started) * 1e3 if end and self.started else None
+        total_ms = self.guess_ms + (end - self.created) * 1e3 if end else None
+        return {"guess_ms": self.guess_ms, "queue_ms": queue_ms, "refine_ms": refine_ms, "total_ms": total_ms}
+
+
+def new_id() -> str:
+    return uuid.uuid4().hex
+
+
+class JobManager:
+    def __init__(self, store: JobStore, pool: RefinePool, metrics: ServiceMetrics, queue_size: int,
+                 result_ttl_s: float):
+        self.store = store
+        self.pool = pool
+        self.metrics = metrics
+        self.capacity = queue_size
+        self.ttl_s = result_ttl_s
+        self._live: dict[str, Job] = {}  # queued or running
+        self._queue: asyncio.Queue[Job] = asyncio.Queue()
+        self._tasks: list[asyncio.Task] = []
+        self._refine_s = 1.0  # moving average, for Retry-After
+        metrics.queue_capacity.set(queue_size)
+
+    # ----- admission -----
+
+    @property
+    def inflight(self) -> int:
+        return len(self._live)
+
+    def check_capacity(self) -> None:
+        """Raise QueueFull when queued + running plans reach queue_size."""
+        n = len(self._live)
+        if n >= self.capacity:
+            workers = max(len(self.pool.slots), 1)
+            retry = math.ceil(self._refine_s * (n - self.capacity + 1) / workers)
+            self.metrics.jobs.labels("rejected").inc()
+            raise QueueFull(n, self.capacity, min(max(retry, 1), 60))
+
+    def submit(self, job: Job, guess_json: bytes | None, scenario_json: bytes) -> dict[str, Any]:
+        """Accept a job (call check_capacity first); returns the stored row. Nothing awaits in between."""
+        row = None
+        if job.persist:
+            row = {
+                "id": job.id,
+                "status": "queued",
+                "created": job.created,
+                "updated": job.created,
+                "scenario": scenario_json.decode(),
+                "options": jsonio.dumps(job.options).decode(),
+                "guess": guess_json.decode() if guess_json is not None else None,
+                "refined": None,
+                "timings": jsonio.dumps(job.timings()).decode(),
+                "error": None,
+            }
+            self.store.insert(row)
+        self._enqueue(job)
+        return row or {}
+
+    def _enqueue(self, job: Job) -> None:
+        self._live[job.id] = job
+        self._queue.put_nowait(job)
+        self.metrics.jobs.labels("queued").inc()
+        self.metrics.queue_depth.set(len(self._live))
+
+    def live(self, job_id: str) -> Job | None:
+        return self._live.get(job_id)
+
+    # ----- lifecycle -----
+
+    async def start(self) -> None:
+        self._recover()
+        self.pool.start()
+        for slot in self.pool.slots:
+            self._tasks.append(asyncio.create_task(self._slot_loop(slot), name=f"slot-{slot.index}"))
+        self._tasks.append(asyncio.create_task(self._sweep_loop(), name="ttl-sweeper"))
+
+    async def stop(self) -> None:
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await t
+        self._tasks.clear()
+        for job in list(self._live.values()):
+            if job.status == "running" and job.persist:
+                # Run again on the next start rather than lose it.
+                self.store.update(job.id, status="queued")
+            elif not job.persist:
+                self._finish(job, "failed", error="the service is shutting down", failure="shutdown")
+        await self.pool.close()
+
+    def _recover(self) -> None:
+        for row in self.store.unfinished():
+            if row["status"] == "running":
+                self.store.update(row["id"], status="failed", error=RESTART_REASON)
+                self.metrics.jobs.labels("failed").inc()
+                log.warning("plan %s: %s", row["id"], RESTART_REASON)
+                continue
+            try:
+                options = jsonio.loads(row["options"])
+                guess = jsonio.loads(row["guess"]) if row["guess"] else None
+                timings = jsonio.loads(row["timings"]) if row["timings"] else {}
+                warm = options.get("warm_start", True) and guess is not None
+                job = Job(
+                    id=row["id"],
+                    scenario=jsonio.loads(row["scenario"]),
+                    options=options,
+                    init_states=np.asarray(guess["states"], dtype=float) if warm else None,
+                    init_controls=np.asarray(guess["controls"], dtype=float) if warm else None,
+                    guess_ms=float(timings.get("guess_ms") or 0.0),
+                    created=row["created"],
+                )
+            except Exception as exc:  # a row this version cannot read: fail it, with the reason
+                self.store.update(row["id"], status="failed", error=f"could not be re-queued after restart: {exc}")
+                continue
+            log.info("plan %s re-queued after restart", job.id)
+            self._enqueue(job)
+
+    async def _sweep_loop(self) -> None:
+        period = min(60.0, max(0.5, self.ttl_s / 4))
+        while True:
+            with contextlib.suppress(Exception):
+                n = self.store.expire(self.ttl_s)
+                if n:
+                    log.info("expired %d finished plans", n)
+            await asyncio.sleep(period)
+
+    # ----- dispatch -----
+
+    async def _slot_loop(self, slot: WorkerSlot) -> None:
+        while True:
+            await slot.ready.wait()
+            self.metrics.workers_alive.set(self.pool.alive)
+            job = await self._queue.get()
+            if job.status != "queued":  # cancelled while queued
+                continue
+            if not slot.alive:  # the slot died between ready and get: give the job to the next free slot
+                self._queue.put_nowait(job)
+                continue
+            try:
+                await self._run(job, slot)
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:  # e.g. the store failed: fail this job, keep the slot serving
+                log.exception("plan %s: dispatch failed", job.id)
+                with contextlib.suppress(Exception):
+                    self._finish(job, "failed", error=f"internal error while running the plan: {exc}",
+                                 failure="error")
+            self.metrics.workers_alive.set(self.pool.alive)
+
+    async def _run(self, job: Job, slot: WorkerSlot) -> None:
+        job.status = "running"
+        job.started = time.time()
+        job.slot = slot
+        if job.persist:
+            self.store.update(job.id, status="running", timings=jsonio.dumps(job.timings()).decode())
+        self.metrics.jobs.labels("running").inc()
+        self.metrics.jobs_running.inc()
+        timeout = float(job.options["timeout_s"])
+        try:
+            out = await slot.run(
+                worker.refine_job,
+                job.scenario,
+                job.init_states,
+                job.init_controls,
+                int(job.options["max_iterations"]),
+                timeout * SOFT_LIMIT_SHARE,
+                timeout=timeout,
+            )
+        except asyncio.CancelledError:
+            raise
+        except WorkerTimeout as exc:
+            self._finish(job, "failed", error=str(exc), failure="timeout")
+        except WorkerDied as exc:
+            self._finish(job, "failed", error=str(exc), failure="worker")
+        except Exception as exc:
+            log.exception("plan %s: refinement raised", job.id)
+            self._finish(job, "failed", error=f"refinement error: {type(exc).__name__}: {exc}", failure="error")
+        else:
+            elapsed = time.time() - job.started
+            self._refine_s = 0.8 * self._refine_s + 0.2 * elapsed
+            self.metrics.refine_latency.observe(elapsed)
+            self.metrics.refine_iterations.observe(out["solver"]["iterations"])
+            self._finish(job, "succeeded", refined=jsonio.dumps(out))
+        finally:
+            self.metrics.jobs_running.dec()
+            job.slot = None
+
+    def _finish(self, job: Job, status: str, refined: bytes | None = None, error: str | None = None,
+                failure: str | None = None) -> None:
+        if job.status in TERMINAL:  # e.g. cancelled while running: the worker's death is expected
+            return
+        job.status = status
+        job.failure = failure
+        job.finished = time.time()
+        job.refined = refined
+        job.error = error
+        self._live.pop(job.id, None)
+        if job.persist:
+            try:
+                self.store.update(
+                    job.id,
+                    status=status,
+                    refined=refined.decode() if refined is not None else None,
+                    timings=jsonio.dumps(job.timings()).decode(),
+                    error=error,
+                    updated=job.finished,
+                )
+            except Exception:
+                log.exception("plan %s: could not store its %s status", job.id, status)
+        self.metrics.jobs.labels(status).inc()
+        self.metrics.queue_depth.set(len(self._live))
+        job.done.set()
+
+    def cancel(self, job: Job, reason: str = "cancelled by client") -> None:
+        """Cancel a queued or running job; a running job's worker process is stopped."""
+        if job.status in TERMINAL:
+            return
+        slot = job.slot if job.status == "running" else None
+        job.cancel_requested = True
+        self._finish(job, "cancelled", error=reason)
+        if slot is not None:
+            slot.kill()

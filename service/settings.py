@@ -1,0 +1,43 @@
+"""Service settings, read from environment variables with the prefix ``PLANNER_`` (pydantic-settings)."""
+
+from __future__ import annotations
+
+import os
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from planner.scenario import Limits
+
+
+class Settings(BaseSettings):
+    """Every field is read from ``PLANNER_<NAME>`` (e.g. ``PLANNER_WORKERS=2``)."""
+
+    model_config = SettingsConfigDict(env_prefix="PLANNER_", extra="ignore")
+
+    host: str = Field("127.0.0.1", description="address uvicorn binds to")
+    port: int = Field(8000, ge=0, le=65535)
+    workers: int = Field(default_factory=lambda: os.cpu_count() or 1, ge=1, le=256,
+                         description="refinement worker processes")
+    worker_nice: int = Field(10, ge=0, le=19, description="CPU niceness of the workers (0: same as the API)")
+    queue_size: int = Field(64, ge=1, description="most plans in flight (queued + running); more answer 429")
+    store_path: str = Field("data/jobs.sqlite", description="SQLite file holding plan jobs and results")
+    result_ttl_s: float = Field(3600.0, gt=0, description="finished plans are deleted this long after they end")
+    max_agents: int = Field(50, ge=1)
+    max_horizon: int = Field(400, ge=1)
+    max_obstacles: int = Field(50, ge=0)
+    max_body_bytes: int = Field(1_000_000, ge=1024, description="larger request bodies answer 413")
+    model_dir: str = Field("models", description="folder with the trained guess models")
+    api_key: SecretStr | None = Field(None, description="when set, every /v1 call needs it (X-API-Key or Bearer)")
+    job_timeout_s: float = Field(120.0, gt=0, description="default and largest per-plan refinement timeout")
+    max_wait_s: float = Field(30.0, ge=0, description="cap on GET /v1/plans/{id}?wait=")
+    log_level: str = "info"
+
+    @field_validator("api_key")
+    @classmethod
+    def _empty_key_is_none(cls, v: SecretStr | None) -> SecretStr | None:
+        return v if v is not None and v.get_secret_value() else None
+
+    @property
+    def limits(self) -> Limits:
+        return Limits(max_agents=self.max_agents, max_horizon=self.max_horizon, max_obstacles=self.max_obstacles)

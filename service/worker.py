@@ -1,0 +1,88 @@
+"""Functions run inside the refinement worker processes (spawned; one job at a time per process).
+
+They only call the library: validate the scenario, run `planner.refiner.refine`, and return a
+JSON-ready result with numpy arrays (pickled back to the service).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import threading
+import time
+from typing import Any
+
+# Single-threaded numerical libraries in the workers: parallelism comes from the process pool.
+THREAD_ENV = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "VECLIB_MAXIMUM_THREADS": "1",
+    "NUMEXPR_NUM_THREADS": "1",
+}
+
+
+def _die_with_parent() -> None:
+    """Never outlive the service (e.g. after it was SIGKILLed): Linux's parent-death signal, else a watchdog."""
+    parent = os.getppid()
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        if libc.prctl(1, signal.SIGKILL, 0, 0, 0) == 0:  # PR_SET_PDEATHSIG
+            if os.getppid() != parent:  # the parent died before prctl took effect
+                os._exit(1)
+            return
+    except (OSError, AttributeError):
+        pass
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watchdog", daemon=True).start()
+
+
+def initialize(nice: int = 0) -> None:
+    """Worker initializer: single-threaded BLAS, Ctrl-C left to the parent, no orphans, and a lower CPU
+    priority than the event loop (`nice`), so that refinements never slow the instant answers."""
+    for key, value in THREAD_ENV.items():
+        os.environ.setdefault(key, value)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _die_with_parent()
+    if nice > 0:
+        with contextlib.suppress(OSError):
+            os.nice(nice)
+    import planner.refiner  # noqa: F401  (import cost paid at warm-up, not by the first job)
+
+
+def warmup() -> int:
+    """A trivial task proving the worker is up; returns its process id."""
+    return os.getpid()
+
+
+def refine_job(
+    scenario: dict[str, Any],
+    states: Any,
+    controls: Any,
+    max_iterations: int,
+    time_limit_s: float | None,
+) -> dict[str, Any]:
+    """Refine `scenario` from (states, controls), or from the straight line when states is None."""
+    from planner.refiner import RefinerSettings, refine
+    from planner.scenario import Scenario
+
+    sc = Scenario.model_validate(scenario)  # limits were checked by the service
+    res = refine(sc, states, controls, RefinerSettings(max_iterations=max_iterations, time_limit_s=time_limit_s))
+    report = res.solver_report()
+    solver = {k: report[k] for k in ("status", "iterations", "osqp_iterations", "solve_ms", "warm_started")}
+    solver["message"] = report.get("message", "")
+    return {
+        "states": res.states,
+        "controls": res.controls,
+        "metrics": res.metrics.to_dict(),
+        "solver": solver,
+    }
