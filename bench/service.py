@@ -9,8 +9,9 @@ bench/results/service.json:
 - POST /v1/guess, di2d-10 and pro-10: open loop at a fixed rate (latency measured from the scheduled send
   time, so queueing in the server counts), and the closed-loop maximum rate;
 - POST /v1/plans: latency of accepting a plan (open loop; the refinements run in the workers meanwhile);
-- sustained refinement throughput per family with the queue bounded (a fixed number of plans in flight,
-  each long-polled to its end, 429s counted);
+- sustained refinement throughput per family with the queue bounded: a second server with queue_size 16,
+  the generator keeping 32 plans in flight (each long-polled to its end); refused posts (429) wait for
+  Retry-After and are counted;
 - where the time of a guess request goes, measured in-process on the same code paths: body validation,
   inference (the library's guess), metrics of the guess, JSON encoding; the rest is HTTP and framework.
 """
@@ -87,9 +88,18 @@ class Conn:
     async def request(self, method: str, path: str, body: bytes = b"") -> tuple[int, dict, bytes]:
         head = (f"{method} {path} HTTP/1.1\r\nHost: {self.host}\r\nContent-Type: application/json\r\n"
                 f"Content-Length: {len(body)}\r\n\r\n").encode()
-        self.writer.write(head + body)
-        await self.writer.drain()
-        status_line = await self.reader.readline()
+        for attempt in (1, 2):
+            try:
+                self.writer.write(head + body)
+                await self.writer.drain()
+                status_line = await self.reader.readline()
+            except ConnectionError:
+                status_line = b""
+            if status_line or attempt == 2:
+                break
+            # the server closed an idle keep-alive connection: reconnect and send again
+            self.close()
+            await self.open()
         status = int(status_line.split()[1])
         headers = {}
         while True:
@@ -169,6 +179,7 @@ async def refinement_throughput(host: str, port: int, family: str, count: int, i
     solver: dict[str, int] = {}
     feasible = [0]
     refine_ms: list[float] = []
+    errors: list[str] = []
 
     async def loop() -> None:
         c = await Conn(host, port).open()
@@ -187,6 +198,8 @@ async def refinement_throughput(host: str, port: int, family: str, count: int, i
                 if doc["status"] in ("succeeded", "failed", "cancelled"):
                     break
             statuses[doc["status"]] = statuses.get(doc["status"], 0) + 1
+            if doc["error"]:
+                errors.append(doc["error"])
             if doc["refined"]:
                 s = doc["refined"]["solver"]["status"]
                 solver[s] = solver.get(s, 0) + 1
@@ -199,7 +212,7 @@ async def refinement_throughput(host: str, port: int, family: str, count: int, i
     elapsed = time.perf_counter() - t0
     return {"family": family, "plans": count, "in_flight": inflight, "seconds": elapsed,
             "plans_per_s": count / elapsed, "statuses": statuses, "solver_status": solver,
-            "feasible": feasible[0], "rejected_429": rejected[0],
+            "feasible": feasible[0], "rejected_429": rejected[0], "errors": errors[:5],
             "refine_ms_median": statistics.median(refine_ms) if refine_ms else None}
 
 
@@ -208,11 +221,13 @@ async def refinement_throughput(host: str, port: int, family: str, count: int, i
 
 def breakdown(family: str, reps: int) -> dict:
     from service import jsonio
+    from service.app import limit_blas_threads
     from service.guess_adapter import load_models, make_guess
     from service.schemas import GuessRequest
     from service.settings import Settings
 
     s = Settings()
+    limit_blas_threads(s.blas_threads)  # as the server does
     ctx = {"limits": s.limits, "job_timeout_s": s.job_timeout_s}
     models = load_models(s.model_dir)
     body = json.dumps({"scenario": sample(family, 0).model_dump(mode="json")}).encode()
@@ -302,7 +317,7 @@ def guess_body(family: str) -> bytes:
     return json.dumps({"scenario": sample(family, 0).model_dump(mode="json")}).encode()
 
 
-async def run(args: argparse.Namespace, host: str, port: int) -> dict:
+async def latency_runs(args: argparse.Namespace, host: str, port: int) -> dict:
     q = args.quick
     res: dict = {}
     # warm-up (first-call costs, connection setup)
@@ -313,13 +328,15 @@ async def run(args: argparse.Namespace, host: str, port: int) -> dict:
         await guess_runs(res, host, port, q, n)
     if "plans" in args.parts:
         await plan_runs(res, host, port, q)
-    if "throughput" in args.parts:
-        counts = {"di2d-1": 40 if q else 200, "di2d-10": 10 if q else 40, "pro-1": 20 if q else 100,
-                  "pro-10": 2}
-        res["refinement_throughput"] = [
-            await refinement_throughput(host, port, fam, cnt, args.in_flight) for fam, cnt in counts.items()
-        ]
     return res
+
+
+async def throughput_runs(args: argparse.Namespace, host: str, port: int) -> dict:
+    q = args.quick
+    counts = {"di2d-1": 40 if q else 200, "di2d-10": 10 if q else 40, "pro-1": 20 if q else 100, "pro-10": 2}
+    return {"refinement_throughput": [
+        await refinement_throughput(host, port, fam, cnt, args.in_flight) for fam, cnt in counts.items()
+    ]}
 
 
 async def server_time(host: str, port: int, route: str, method: str = "POST") -> tuple[float, float]:
@@ -352,6 +369,7 @@ async def guess_runs(res: dict, host: str, port: int, q: bool, n: int) -> None:
     di, pro = guess_body("di2d-10"), guess_body("pro-10")
     m = 200 if q else 1000
     res["guess_di2d-10_open_loop_200rps"] = await measured(host, port, g, open_loop(host, port, g, di, 200, n))
+    res["guess_di2d-10_open_loop_4rps"] = await measured(host, port, g, open_loop(host, port, g, di, 4, 40, conns=4))
     res["guess_di2d-10_closed_loop_max"] = await measured(host, port, g, closed_loop(host, port, g, di, 8, n))
     res["guess_pro-10_open_loop_50rps"] = await measured(host, port, g, open_loop(host, port, g, pro, 50, m))
     res["guess_pro-10_closed_loop_max"] = await measured(host, port, g, closed_loop(host, port, g, pro, 8, m))
@@ -360,9 +378,19 @@ async def guess_runs(res: dict, host: str, port: int, q: bool, n: int) -> None:
 async def plan_runs(res: dict, host: str, port: int, q: bool) -> None:
     # accepting plans: di2d-10 (the refinements run in the workers meanwhile, on the same 2 cores)
     p = "/v1/plans"
+    # a busy server (200 and 50 plans/s of di2d-1, which the workers refine in ~25 ms each) and a mostly
+    # idle one (4 plans/s of di2d-10): at low rates each request meets a cold, descheduled process
+    for rate in (200, 50):
+        res[f"plans_di2d-1_open_loop_{rate}rps"] = await measured(
+            host, port, p, open_loop(host, port, p, guess_body("di2d-1"), rate, 200 if q else 1000, conns=8))
+        await drain(host, port)
     res["plans_di2d-10_open_loop_4rps"] = await measured(
-        host, port, p, open_loop(host, port, p, guess_body("di2d-10"), 4, 20 if q else 60))
-    # let the accepted plans drain before measuring throughput
+        host, port, p, open_loop(host, port, p, guess_body("di2d-10"), 4, 20 if q else 60, conns=4))
+    await drain(host, port)
+
+
+async def drain(host: str, port: int) -> None:
+    """Wait (bounded) until the server has no plan in flight."""
     c = await Conn(host, port).open()
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline:
@@ -377,8 +405,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer requests (smoke run)")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
-    ap.add_argument("--queue-size", type=int, default=8, help="server queue bound for the throughput runs")
-    ap.add_argument("--in-flight", type=int, default=8, help="plans the generator keeps in flight")
+    ap.add_argument("--queue-size", type=int, default=16,
+                    help="the throughput server's queue bound (queued + running)")
+    ap.add_argument("--in-flight", type=int, default=32,
+                    help="plans the generator tries to keep in flight in the throughput runs (429s back off)")
     ap.add_argument("--parts", default="guess,plans,throughput", help="comma list of guess, plans, throughput")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "service.json"))
     args = ap.parse_args()
@@ -390,11 +420,18 @@ def main() -> None:
                                             "parts": sorted(args.parts)}}
     result["breakdown_in_process"] = [breakdown(f, 200 if args.quick else 1000) for f in ("di2d-10", "pro-10")]
     with tempfile.TemporaryDirectory() as tmp:
-        srv = Server(args.workers, args.queue_size, Path(tmp) / "jobs.sqlite")
-        try:
-            result.update(asyncio.run(run(args, "127.0.0.1", srv.port)))
-        finally:
-            srv.stop()
+        if args.parts & {"guess", "plans"}:  # a queue large enough that latency runs are never refused
+            srv = Server(args.workers, 4096, Path(tmp) / "latency.sqlite")
+            try:
+                result.update(asyncio.run(latency_runs(args, "127.0.0.1", srv.port)))
+            finally:
+                srv.stop()
+        if "throughput" in args.parts:  # the bound in force: the generator keeps more plans in flight
+            srv = Server(args.workers, args.queue_size, Path(tmp) / "throughput.sqlite")
+            try:
+                result.update(asyncio.run(throughput_runs(args, "127.0.0.1", srv.port)))
+            finally:
+                srv.stop()
     result["machine"]["load_avg_at_end"] = os.getloadavg()
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

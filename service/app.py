@@ -5,6 +5,7 @@ since httpx's ASGITransport runs no lifespan events."""
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
@@ -39,6 +40,19 @@ class ServiceState:
     running: bool = False
 
 
+def limit_blas_threads(n: int) -> None:
+    """Cap BLAS threads in this process (threadpoolctl): a 2-thread OpenBLAS makes a pro-10 forward pass
+    ~15x slower on a busy 2-core machine than one thread does."""
+    if n <= 0:
+        return
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover
+        log.warning("threadpoolctl is not installed: BLAS keeps its default thread count")
+        return
+    threadpool_limits(limits=n)
+
+
 @contextlib.asynccontextmanager
 async def app_context(app: FastAPI) -> AsyncIterator[FastAPI]:
     """Start the store, the models and the workers; stop them on exit. Entering twice is a no-op."""
@@ -47,6 +61,7 @@ async def app_context(app: FastAPI) -> AsyncIterator[FastAPI]:
         yield app
         return
     s = svc.settings
+    limit_blas_threads(s.blas_threads)
     svc.store = JobStore(s.store_path)
     try:
         svc.models = load_models(s.model_dir)
@@ -56,6 +71,10 @@ async def app_context(app: FastAPI) -> AsyncIterator[FastAPI]:
     except Exception as exc:  # not ready; guesses fall back to interpolation
         log.exception("could not load the guess models from %s", s.model_dir)
         svc.models_error = f"could not load models from {s.model_dir}: {exc}"
+    # Startup objects (modules, schemas, models) leave the cyclic GC: a full collection of this process
+    # took ~74 ms, a p99 spike for whichever requests it landed on; after freeze() it takes microseconds.
+    gc.collect()
+    gc.freeze()
     svc.pool = RefinePool(s.workers, nice=s.worker_nice)
     svc.jobs = JobManager(svc.store, svc.pool, svc.metrics, s.queue_size, s.result_ttl_s)
     await svc.jobs.start()

@@ -20,7 +20,7 @@ import numpy as np
 
 from service import jsonio, worker
 from service.metrics import ServiceMetrics
-from service.pool import RefinePool, WorkerDied, WorkerSlot, WorkerTimeout
+from service.pool import RefinePool, WorkerDied, WorkerError, WorkerSlot, WorkerTimeout
 from service.store import TERMINAL, JobStore
 
 log = logging.getLogger("service.jobs")
@@ -235,6 +235,8 @@ class JobManager:
             self._finish(job, "failed", error=str(exc), failure="timeout")
         except WorkerDied as exc:
             self._finish(job, "failed", error=str(exc), failure="worker")
+        except WorkerError as exc:
+            self._finish(job, "failed", error=f"refinement error: {exc}", failure="error")
         except Exception as exc:
             log.exception("plan %s: refinement raised", job.id)
             self._finish(job, "failed", error=f"refinement error: {type(exc).__name__}: {exc}", failure="error")

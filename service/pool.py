@@ -1,8 +1,13 @@
-"""The refinement worker pool: `workers` slots, each a one-process `ProcessPoolExecutor` (spawn).
+"""The refinement worker pool: `workers` slots, each one spawned process and two one-way pipes.
+
+No threads in the service process: a job is pickled onto the slot's job pipe, and the event loop is woken
+by `loop.add_reader` when the answer pipe (read without blocking, frame by frame) or the process's exit
+sentinel becomes readable, so it only awaits, it never runs a solve. (A `ProcessPoolExecutor` was
+measured first: its manager and feeder threads took the GIL from the event loop for 0.8-2 ms per job
+on a loaded 2-core machine.)
 
 One process per slot means a job can be stopped (cancel, timeout) by killing exactly its process, and a
-crashed process fails only its own job; the slot then starts a fresh process. The event loop only
-awaits futures (`asyncio.wrap_future`), it never runs a solve.
+crashed process fails only its own job; the slot then starts a fresh process.
 """
 
 from __future__ import annotations
@@ -12,11 +17,9 @@ import contextlib
 import logging
 import multiprocessing
 import os
-import signal
+import pickle
+import struct
 from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
-from pathlib import Path
 from typing import Any
 
 from service import worker
@@ -30,6 +33,10 @@ class WorkerDied(RuntimeError):
 
 class WorkerTimeout(TimeoutError):
     """The job overran its wall-clock timeout; its process was killed."""
+
+
+class WorkerError(RuntimeError):
+    """The job raised inside the worker; the message carries the exception."""
 
 
 @contextlib.contextmanager
@@ -48,23 +55,69 @@ def _thread_env() -> Iterator[None]:
                 os.environ[k] = v
 
 
-def _is_our_child(pid: int) -> bool:
-    """Guards against killing a recycled pid: true if pid is (still) a child of this process."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except FileNotFoundError:
-        return False
-    except OSError:  # no /proc: trust the pid
-        return True
-    return int(stat.rsplit(")", 1)[1].split()[1]) == os.getpid()
+_PENDING = object()
+
+
+class _FrameReader:
+    """Non-blocking reader of `multiprocessing.Connection` frames (a big-endian int32 length, or -1 and a
+    uint64 length, then a pickle), so that an answer larger than the pipe buffer is assembled across
+    several wake-ups instead of blocking the event loop."""
+
+    def __init__(self, conn: Any):
+        self._conn = conn  # kept open for its file descriptor
+        self._fd = conn.fileno()
+        os.set_blocking(self._fd, False)
+        self._buf = bytearray()
+
+    def fileno(self) -> int:
+        return self._fd
+
+    def read(self) -> Any:
+        """The next message, _PENDING if it is not complete yet; EOFError when the writer has gone."""
+        eof = False
+        while True:
+            try:
+                chunk = os.read(self._fd, 1 << 20)
+            except BlockingIOError:
+                break
+            if not chunk:
+                eof = True
+                break
+            self._buf += chunk
+        message = self._take()
+        if message is _PENDING and eof:
+            raise EOFError("worker pipe closed")
+        return message
+
+    def _take(self) -> Any:
+        buf = self._buf
+        if len(buf) < 4:
+            return _PENDING
+        (size,) = struct.unpack("!i", buf[:4])
+        start = 4
+        if size == -1:
+            if len(buf) < 12:
+                return _PENDING
+            (size,) = struct.unpack("!Q", buf[4:12])
+            start = 12
+        if len(buf) < start + size:
+            return _PENDING
+        payload = bytes(buf[start:start + size])
+        del buf[:start + size]
+        return pickle.loads(payload)
+
+    def close(self) -> None:
+        self._conn.close()
 
 
 class WorkerSlot:
     def __init__(self, index: int, context: multiprocessing.context.BaseContext, nice: int = 0):
         self.index = index
-        self._nice = nice
         self._ctx = context
-        self._executor: ProcessPoolExecutor | None = None
+        self._nice = nice
+        self._proc: multiprocessing.process.BaseProcess | None = None
+        self._conn: Any = None  # the job pipe's writing end
+        self._answers: _FrameReader | None = None
         self.pid: int | None = None
         self.ready = asyncio.Event()
         self.busy = False
@@ -72,6 +125,8 @@ class WorkerSlot:
         self.last_error: str | None = None
         self._starting: asyncio.Task | None = None
         self._closed = False
+        self._started_once = False
+        self._watched: tuple[int, ...] = ()
 
     # ----- lifecycle -----
 
@@ -84,40 +139,67 @@ class WorkerSlot:
 
     async def _start(self) -> None:
         delay = 0.5
-        if self._executor is not None:
+        if self._started_once:
             self.restarts += 1
         while not self._closed:
             self._discard()
             try:
+                job_r, job_w = self._ctx.Pipe(duplex=False)  # jobs: service -> worker (blocking writes)
+                res_r, res_w = self._ctx.Pipe(duplex=False)  # answers: worker -> service (read by the loop)
+                proc = self._ctx.Process(target=worker.serve, args=(job_r, res_w, self._nice), daemon=True,
+                                         name=f"planner-worker-{self.index}")
                 with _thread_env():
-                    self._executor = ProcessPoolExecutor(
-                        max_workers=1, mp_context=self._ctx, initializer=worker.initialize,
-                        initargs=(self._nice,),
-                    )
-                    fut = self._executor.submit(worker.warmup)
-                self.pid = await asyncio.wrap_future(fut)
+                    proc.start()
+                job_r.close()
+                res_w.close()
+                self._proc, self._conn, self._answers = proc, job_w, _FrameReader(res_r)
+                kind, pid = await asyncio.wait_for(self._receive(), 120)
+                if kind != "ready":
+                    raise RuntimeError(f"unexpected first message {kind!r}")
+                self.pid = pid
+                self._started_once = True
                 self.ready.set()
-                log.info("worker %d up (pid %s)", self.index, self.pid)
+                log.info("worker %d up (pid %s)", self.index, pid)
                 return
+            except asyncio.CancelledError:
+                self._discard()
+                raise
             except Exception as exc:  # spawn failed: retry with backoff, /readyz says why
                 self.last_error = f"worker start failed: {exc!r}"
                 log.warning("worker %d: %s; retrying in %.1f s", self.index, self.last_error, delay)
+                self._discard()
                 await asyncio.sleep(delay)
                 delay = min(delay * 2, 10.0)
 
+    def _unwatch(self) -> None:
+        loop = asyncio.get_running_loop()
+        for fd in self._watched:
+            loop.remove_reader(fd)
+        self._watched = ()
+
     def _discard(self) -> None:
-        ex, self._executor = self._executor, None
         self.ready.clear()
-        if ex is not None:
-            self.kill()
-            ex.shutdown(wait=False, cancel_futures=True)
+        self._unwatch()  # before closing: a closed fd number can be reused at once
+        proc, conn, answers = self._proc, self._conn, self._answers
+        self._proc = self._conn = self._answers = None
         self.pid = None
+        for c in (conn, answers):
+            if c is not None:
+                with contextlib.suppress(Exception):
+                    c.close()
+        if proc is not None:
+            with contextlib.suppress(Exception):
+                if proc.is_alive():  # is_alive reaps a dead child, so a recycled pid is never killed
+                    proc.kill()
+                proc.join(1)
 
     def kill(self) -> None:
-        """SIGKILL the slot's process (a no-op when it has none or it is gone)."""
-        if self.pid is not None and _is_our_child(self.pid):
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.kill(self.pid, signal.SIGKILL)
+        """SIGKILL the slot's process (a no-op when it has none or it has ended)."""
+        proc = self._proc
+        if proc is not None:
+            with contextlib.suppress(Exception):
+                if proc.is_alive():
+                    proc.kill()
 
     async def close(self) -> None:
         self._closed = True
@@ -129,7 +211,62 @@ class WorkerSlot:
 
     @property
     def alive(self) -> bool:
-        return self.ready.is_set() and self._executor is not None
+        return self.ready.is_set() and self._proc is not None
+
+    # ----- messages -----
+
+    def _receive(self) -> asyncio.Future:
+        """A future for the next message from the worker; WorkerDied if the process ends first."""
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future = loop.create_future()
+        answers, proc = self._answers, self._proc
+        assert answers is not None and proc is not None
+        fds = (answers.fileno(), proc.sentinel)
+
+        def done() -> None:
+            if self._watched == fds:
+                self._unwatch()
+
+        def on_message() -> None:
+            if fut.done():
+                return
+            try:
+                message = answers.read()
+            except EOFError:
+                done()
+                fut.set_exception(self._died())
+                return
+            except Exception as exc:  # a frame that does not unpickle
+                done()
+                fut.set_exception(WorkerDied(f"unreadable answer from worker process {self.pid}: {exc!r}"))
+                return
+            if message is not _PENDING:
+                done()
+                fut.set_result(message)
+
+        def on_exit() -> None:
+            if fut.done():
+                return
+            on_message()  # an answer written just before the exit is still read
+            if not fut.done():
+                done()
+                fut.set_exception(self._died())
+
+        self._unwatch()
+        loop.add_reader(fds[0], on_message)
+        loop.add_reader(fds[1], on_exit)
+        self._watched = fds
+        fut.add_done_callback(lambda _: done())
+        return fut
+
+    def _died(self) -> WorkerDied:
+        proc = self._proc
+        code = None
+        if proc is not None:
+            proc.join(0.2)
+            code = proc.exitcode
+        how = f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+        return WorkerDied(f"worker process {self.pid} died while refining ({how})")
 
     # ----- running -----
 
@@ -137,24 +274,28 @@ class WorkerSlot:
         """Run fn(*args) in this slot's process; WorkerTimeout or WorkerDied restart the process."""
         if not self.alive:
             raise WorkerDied("worker process not ready")
-        assert self._executor is not None
         self.busy = True
         try:
             try:
-                fut = self._executor.submit(fn, *args)
-            except (BrokenProcessPool, RuntimeError) as exc:
+                self._conn.send((fn, args))
+            except (OSError, ValueError) as exc:
                 self.start()
                 raise WorkerDied(f"worker process unavailable ({exc})") from exc
             try:
-                return await asyncio.wait_for(asyncio.wrap_future(fut), timeout)
+                kind, payload = await asyncio.wait_for(self._receive(), timeout)
             except TimeoutError as exc:
                 self.kill()
                 self.start()
                 raise WorkerTimeout(f"refinement ran past its timeout of {timeout:g} s; worker stopped") from exc
-            except BrokenProcessPool as exc:
-                pid = self.pid
+            except WorkerDied:
                 self.start()
-                raise WorkerDied(f"worker process {pid} died while refining (crashed or killed)") from exc
+                raise
+            except asyncio.CancelledError:  # shutdown: the process is mid-job, do not reuse it
+                self.kill()
+                raise
+            if kind == "error":
+                raise WorkerError(payload)
+            return payload
         finally:
             self.busy = False
 

@@ -19,6 +19,8 @@ class Settings(BaseSettings):
     port: int = Field(8000, ge=0, le=65535)
     workers: int = Field(default_factory=lambda: os.cpu_count() or 1, ge=1, le=256,
                          description="refinement worker processes")
+    blas_threads: int = Field(1, ge=0, description="BLAS threads of the service process, which runs the guesses "
+                              "(small matrix products: one thread is fastest); 0 leaves the library default")
     worker_nice: int = Field(10, ge=0, le=19, description="CPU niceness of the workers (0: same as the API)")
     queue_size: int = Field(64, ge=1, description="most plans in flight (queued + running); more answer 429")
     store_path: str = Field("data/jobs.sqlite", description="SQLite file holding plan jobs and results")

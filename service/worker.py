@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import pickle
 import signal
 import threading
 import time
@@ -53,15 +54,38 @@ def initialize(nice: int = 0) -> None:
         os.environ.setdefault(key, value)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _die_with_parent()
+    with contextlib.suppress(ImportError):  # the environment above already does it when numpy is not loaded yet
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(limits=1)
     if nice > 0:
         with contextlib.suppress(OSError):
             os.nice(nice)
     import planner.refiner  # noqa: F401  (import cost paid at warm-up, not by the first job)
 
 
-def warmup() -> int:
-    """A trivial task proving the worker is up; returns its process id."""
-    return os.getpid()
+def serve(jobs: Any, answers: Any, nice: int = 0) -> None:
+    """Worker main loop: announce ("ready", pid) on `answers`, then answer each (fn, args) read from `jobs`
+    with ("ok", result) or ("error", message), until the job pipe closes."""
+    initialize(nice)
+    answers.send(("ready", os.getpid()))
+    while True:
+        try:
+            fn, args = jobs.recv()
+        except (EOFError, OSError):
+            return
+        try:
+            answer = ("ok", fn(*args))
+        except Exception as exc:
+            answer = ("error", f"{type(exc).__name__}: {exc}")
+        try:
+            data = pickle.dumps(answer)
+        except Exception as exc:  # the result did not pickle
+            data = pickle.dumps(("error", f"could not return the result: {type(exc).__name__}: {exc}"))
+        try:
+            answers.send_bytes(data)
+        except (EOFError, OSError):
+            return
 
 
 def refine_job(

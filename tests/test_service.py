@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 
 import httpx
@@ -14,6 +15,7 @@ from planner.guess import interpolation
 from planner.scenario import load_scenario
 from service import jsonio
 from service.app import app_context, create_app
+from service.pool import RefinePool, WorkerError
 from service.settings import Settings
 from service.store import JobStore
 
@@ -133,6 +135,16 @@ async def test_long_poll_returns_when_the_wait_runs_out_and_cancel_stops_a_runni
     # the killed worker is replaced: the next plan still succeeds
     r = await client.post("/v1/plans", json={"scenario": small(3)})
     assert (await finished(client, r.json()["id"]))["status"] == "succeeded"
+
+
+async def test_a_plan_past_its_timeout_fails_with_the_reason_and_solve_answers_504(client):
+    r = await client.post("/v1/plans", json={"scenario": heavy(), "options": {"timeout_s": 1}})
+    done = await finished(client, r.json()["id"])
+    assert done["status"] == "failed"
+    assert "timeout of 1 s" in done["error"]
+    r = await client.post("/v1/solve", json={"scenario": heavy(), "options": {"timeout_s": 1}})
+    assert r.status_code == 504
+    assert "timeout" in r.json()["detail"]
 
 
 async def test_sse_sends_guess_then_refined_then_ends(client):
@@ -428,6 +440,19 @@ async def test_graceful_shutdown_puts_running_plans_back_in_the_queue(tmp_path):
     store = JobStore(s.store_path)
     assert store.get(plan_id)["status"] == "queued"
     store.close()
+
+
+async def test_worker_answers_larger_than_the_pipe_buffer_arrive_whole_and_errors_carry_the_reason():
+    pool = RefinePool(1)
+    try:
+        await asyncio.wait_for(asyncio.gather(*pool.start()), 60)
+        big = await pool.slots[0].run(np.ones, (1000, 1000), timeout=30)  # 8 MB, many pipe buffers
+        assert big.shape == (1000, 1000) and big.sum() == 1e6
+        with pytest.raises(WorkerError, match="ValueError"):
+            await pool.slots[0].run(math.sqrt, -1.0, timeout=30)
+        assert pool.slots[0].alive  # a failing job does not cost the process
+    finally:
+        await pool.close()
 
 
 def test_store_expires_finished_plans_after_the_ttl(tmp_path):

@@ -107,27 +107,44 @@ FAMILY_CASES = {
 }
 
 
+def post_family(server: Server, family: str, seed: int, options: dict) -> dict:
+    """Post a sampled scenario; the answer carries the guess at once."""
+    scenario = sample(family, seed)
+    r = server.client.post("/v1/plans", json={"scenario": scenario.model_dump(mode="json"), "options": options})
+    assert r.status_code == 202, r.text
+    doc = r.json()
+    assert doc["status"] in ("queued", "running") and doc["refined"] is None
+    n, t, nx = scenario.n_agents, scenario.horizon, scenario.nx
+    assert np.shape(doc["guess"]["states"]) == (n, t + 1, nx)
+    assert np.shape(doc["guess"]["controls"]) == (n, t, scenario.nu)
+    return doc
+
+
+def check_refined(server: Server, family: str, doc: dict, limit_s: float) -> None:
+    """The plan ends succeeded, feasible, and with no more fuel than a feasible guess."""
+    done = poll(server.client, doc["id"], TERMINAL, limit_s=limit_s)
+    assert done["status"] == "succeeded", (family, done["status"], done["error"])
+    metrics = done["refined"]["metrics"]
+    assert metrics["feasible"] is True, (family, metrics["relative_violations"])
+    guess = doc["guess"]["metrics"]
+    if guess["feasible"]:
+        assert metrics["fuel"] <= guess["fuel"] * (1 + 1e-9), family
+    assert done["timings"]["total_ms"] >= done["timings"]["refine_ms"] > 0
+
+
 def test_each_family_gets_the_guess_at_once_then_a_feasible_refined_plan(server):
-    posted = {}
-    for family, (seed, options) in FAMILY_CASES.items():
-        scenario = sample(family, seed)
-        r = server.client.post("/v1/plans", json={"scenario": scenario.model_dump(mode="json"), "options": options})
-        assert r.status_code == 202, r.text
-        doc = r.json()
-        assert doc["status"] in ("queued", "running") and doc["refined"] is None
-        n, t, nx = scenario.n_agents, scenario.horizon, scenario.nx
-        assert np.shape(doc["guess"]["states"]) == (n, t + 1, nx)
-        assert np.shape(doc["guess"]["controls"]) == (n, t, scenario.nu)
-        posted[family] = doc
+    posted = {family: post_family(server, family, seed, options) for family, (seed, options) in FAMILY_CASES.items()}
     for family, doc in posted.items():
-        done = poll(server.client, doc["id"], TERMINAL, limit_s=150)
-        assert done["status"] == "succeeded", (family, done["status"], done["error"])
-        metrics = done["refined"]["metrics"]
-        assert metrics["feasible"] is True, (family, metrics["relative_violations"])
-        guess = doc["guess"]["metrics"]
-        if guess["feasible"]:
-            assert metrics["fuel"] <= guess["fuel"] * (1 + 1e-9), family
-        assert done["timings"]["total_ms"] >= done["timings"]["refine_ms"] > 0
+        check_refined(server, family, doc, limit_s=150)
+
+
+def test_pro_10_warm_started_from_a_shipped_model_gets_a_feasible_refined_plan(server):
+    """pro-10 end to end when a pro-10 model ships: warm-started, its refinement takes seconds, not minutes."""
+    doc = post_family(server, "pro-10", 0, {"timeout_s": 140})
+    if doc["guess"]["source"] != "mlp":
+        server.client.delete(f"/v1/plans/{doc['id']}")
+        pytest.skip("no pro-10 model in models/: a straight-line start refines for minutes on two shared cores")
+    check_refined(server, "pro-10", doc, limit_s=150)
 
 
 def test_sse_streams_the_guess_before_the_plan_ends(server):
