@@ -67,7 +67,7 @@ RUN set -eu; \
     find "$sp" -depth -type d -name tests ! -path "$sp/torch/*" -exec rm -rf {} +; \
     python -m pip uninstall -q -y pip setuptools wheel 2>/dev/null || true; \
     rm -rf "$sp"/_distutils_hack "$sp"/distutils-precedence.pth; \
-    python -c 'import planner, torch, numpy, scipy, osqp, fastapi, uvicorn, matplotlib, prometheus_client; print("ok", torch.__version__)'
+    python -c 'import planner, service.app, torch, numpy, scipy, osqp, fastapi, uvicorn, matplotlib, prometheus_client, orjson, threadpoolctl, safetensors; print("ok", torch.__version__)'
 
 # ---------------------------------------------------------------- final stage
 FROM ${BASE_IMAGE} AS final

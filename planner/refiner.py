@@ -62,8 +62,11 @@ class RefinerSettings:
     prox_control: float = 1e-3  # proximal weight on controls (non-dimensional w)
     convex_loop: bool = False
     prox_final: float = 1e-3  # proximal weight in the final phase (states and slacks)
-    prox_final_control: float = 1e-3  # ... on the controls
-    final_eps: tuple[float, ...] = (1e-4, 1e-5)  # OSQP tolerances of the final proximal solves
+    prox_final_control: float = 1.0  # ... on the controls, after an SCP loop (the centre is near-optimal)
+    prox_convex_control: float = 0.05  # ... on the controls without collision rows (the centre is the cold start)
+    final_eps: tuple[float, ...] = (1e-4,) + (1e-5,) * 9  # OSQP tolerances of the final proximal solves
+    final_step_tol: float = 1e-7  # a polished final solve that moves the controls less than this ends the phase
+    accept_polished: bool = False  # with collision rows, let the first polished final solve end the phase
     step_tol: float = 2e-3  # largest position change (units of L) that counts as converged
     fuel_tol: float = 1e-3  # relative fuel change that counts as converged
     slack_tol: float = 1e-3  # largest slack tolerated in the loop (ADMM accuracy there is eps_loose)
@@ -76,7 +79,7 @@ class RefinerSettings:
     candidate_buffer: float = 1.0  # pairs closer than (1 + buffer) * d in an iterate get rows
     osqp_max_iter: int = 4000
     polish: bool = False
-    polish_settings: dict = field(default_factory=dict)
+    osqp_extra: dict = field(default_factory=dict)  # further OSQP settings, passed to setup as they are
     alpha: float = 1.6
 
 
@@ -407,6 +410,7 @@ class Refiner:
             check_dualgap=False,
             warm_starting=True,
             alpha=self.settings.alpha,
+            **self.settings.osqp_extra,
         )
         if y is not None and y.size == n_rows:
             self._qp.warm_start(x=z, y=y)
@@ -555,7 +559,9 @@ class Refiner:
                                     f"{res.info.status} (final, polish {res.info.status_polish})")
                 )
                 candidates.append(self._candidate(z))
-                if res.info.status_polish == 1 and step <= 1e-7 * self.scaling.w_max:
+                if res.info.status_polish == 1 and (
+                    step <= cfg.final_step_tol * self.scaling.w_max or (self._k_rows and cfg.accept_polished)
+                ):
                     break
             if self._k_rows and not any(c[2].feasible for c in candidates):
                 # ADMM residuals exceeded the margin: one more solve about the best candidate, wider margin.
@@ -640,7 +646,7 @@ class Refiner:
         hi = self._hi
         if final:
             rho = np.full_like(self._rho, self.settings.prox_final)
-            rho[self._w_cols] = self.settings.prox_final_control
+            rho[self._w_cols] = self.settings.prox_final_control if self._k_rows else self.settings.prox_convex_control
             # Slacks are pinned to zero: the final problem has hard constraints.
             hi = self._hi.copy()
             hi[self._slack_rows] = 0.0

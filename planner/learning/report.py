@@ -32,6 +32,13 @@ PAPER = {
     "pro-10": {"rmse": "failed", "fuel": "\"much higher\" than GT (no number)", "time": "n/a", "data": "30k"},
 }
 HYBRID_N = {"di2d-1": 100, "di2d-10": 40, "pro-1": 100, "pro-10": 3}
+NOTES = {
+    "pro-10": "Note: the pro-10 'ground truth' is the refiner's cold-start plan, a local optimum. Flying each deputy "
+    "on its own optimal transfer costs about a tenth of that fuel but collides; the refiner started from the "
+    "per-agent network's guess resolves the collisions and lands on a feasible plan that is far cheaper than the "
+    "cold start's (hybrid table below). So 'network fuel vs ground truth' is far below 1 here, and the RMSE against "
+    "the cold-start plans is large: they are a different, costlier solution, not the optimum.",
+}
 # Families whose cold solves cost minutes: the cold side of the hybrid table is the datagen record.
 COLD_RECORDED = ("pro-10",)
 TARGETS_TEXT = {
@@ -187,22 +194,23 @@ def fig_paths_2d(path, sc: Scenario, gt: np.ndarray, preds: dict[str, np.ndarray
 
 
 def fig_paths_3d(path, sc: Scenario, gt: np.ndarray, preds: dict[str, np.ndarray], title: str) -> None:
+    """PRO transfers stay in the x-y plane (z = 0 throughout), so they are drawn there, the chief at the origin."""
     import matplotlib.pyplot as plt
 
     cols = len(preds)
-    fig = plt.figure(figsize=(5 * cols, 4.5))
-    for k, (name, st) in enumerate(preds.items()):
-        ax = fig.add_subplot(1, cols, k + 1, projection="3d")
+    fig, axes = plt.subplots(1, cols, figsize=(4.5 * cols, 4.5), squeeze=False)
+    for ax, (name, st) in zip(axes[0], preds.items(), strict=True):
         for i in range(sc.n_agents):
-            ax.plot(*gt[i, :, :3].T, color="black", lw=1, label="ground truth" if i == 0 else None)
-            ax.plot(*st[i, :, :3].T, color="tab:orange", lw=1, ls="--", label=name if i == 0 else None)
-            ax.scatter(*gt[i, 0, :3], color="green", s=10)
-            ax.scatter(*gt[i, -1, :3], color="red", s=10)
-        ax.scatter(0, 0, 0, color="blue", marker="*", s=40, label="chief")
-        ax.set_xlabel("x (radial)")
-        ax.set_ylabel("y (along-track)")
+            ax.plot(gt[i, :, 1], gt[i, :, 0], color="black", lw=1, label="ground truth" if i == 0 else None)
+            ax.plot(st[i, :, 1], st[i, :, 0], color="tab:orange", lw=1, ls="--", label=name if i == 0 else None)
+            ax.plot(gt[i, 0, 1], gt[i, 0, 0], "o", color="green", ms=4)
+            ax.plot(gt[i, -1, 1], gt[i, -1, 0], "s", color="red", ms=4)
+        ax.plot(0, 0, "*", color="blue", ms=10, label="chief")
+        ax.set_xlabel("y, along-track (m)")
+        ax.set_ylabel("x, radial (m)")
+        ax.set_aspect("equal")
         ax.legend(fontsize=7)
-        ax.set_title(name, fontsize=9)
+        ax.set_title(f"{name} (start o, finish s; z = 0)", fontsize=9)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
@@ -301,8 +309,10 @@ def build(out: str | Path = "reports/paper.md", model_dir: str | Path = "models"
     w("- **Paper arch.**: 4 x 100, ReLU, dropout 0.5, predicts states (positions and velocities), MSE; "
       "**ours**: same MLP trunk, output = control change through a fixed linear dynamics layer "
       "(u = u_me + P delta, states = rollout(u); u_me the minimum-energy transfer, P the projection that keeps x(T)), "
-      "loss = MSE on standardized states + MSE on standardized controls. pro-10 (ours) is one per-agent network "
-      "shared by the ten deputies, trained on pro-1 data plus the pro-10 training agents.\n")
+      "loss = MSE on standardized states + MSE on standardized controls (pro-1, pro-10: + mean |u| / mean |u_gt|, "
+      "`--fuel-weight 1`). pro-10 (ours) is one per-agent network shared by the ten deputies, trained on pro-1 data "
+      "only (pro-10 cold solves cost minutes each, so pro-10 data only tests it); it ignores the other agents, and "
+      "the refiner resolves the collisions.\n")
 
     # ---- data ----
     w("## Data\n")
@@ -316,11 +326,14 @@ def build(out: str | Path = "reports/paper.md", model_dir: str | Path = "models"
             w(f"| {fam} | – | – | – | no model | {want[fam]} | – |")
             continue
         src = ms[0].card["data"]["sources"]
+        test_only = ms[0].card["data"].get("own_data") == "test"
         for s in src:
-            w(f"| {fam}{'' if s['family'] == fam else ' (via ' + s['family'] + ')'} | {s['attempted']} | "
+            own = s["family"] == fam
+            used = ("test only" if test_only else ms[0].card["data"]["dataset_size"]) if own else \
+                f"{s['accepted']} (trains the per-agent net)"
+            w(f"| {fam}{'' if own else ' (via ' + s['family'] + ')'} | {s['attempted']} | "
               f"{', '.join(f'{k} {v}' for k, v in sorted(s['status_counts'].items()))} | {s['accepted']} "
-              f"({s['policy']}) | {ms[0].card['data']['dataset_size'] if s['family'] == fam else s['accepted']} | "
-              f"{want[fam] if s['family'] == fam else ''} | {_fmt(s['median_solve_s'] * 1e3)} ms |")
+              f"({s['policy']}) | {used} | {want[fam] if own else ''} | {_fmt(s['median_solve_s'] * 1e3)} ms |")
     w("")
 
     # ---- per family ----
@@ -337,6 +350,8 @@ def build(out: str | Path = "reports/paper.md", model_dir: str | Path = "models"
         w(f"## {fam}\n")
         w(f"Test split: {len(scen)} held-out instances (`tests/data/{fam}.npz`); ground-truth fuel "
           f"{_pm(split['fuel'])}.\n")
+        if fam in NOTES:
+            w(NOTES[fam] + "\n")
         w("| model | data | pos RMSE | vel RMSE | state RMSE | network fuel | fuel / GT | p | plan feasible | "
           "median rel. violation (dyn, ctrl, coll, obst) | 1 sample | batch 2000 |")
         w("|---|---|---|---|---|---|---|---|---|---|---|---|")

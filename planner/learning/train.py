@@ -90,7 +90,7 @@ def _aux_rows(aux: dict) -> dict:
 
 def _per_agent(x: np.ndarray, y: np.ndarray, n: int, dim: int) -> tuple[np.ndarray, np.ndarray]:
     f = n_agent_features(dim)
-    return x[:, : n * f].reshape(-1, f), y.reshape(x.shape[0] * n, -1)
+    return x[:, : n * f].reshape(-1, f), y.reshape(x.shape[0] * n, y.shape[-1] // n)
 
 
 def state_errors(pred: np.ndarray, true: np.ndarray, dim: int) -> dict[str, np.ndarray]:
@@ -514,7 +514,17 @@ def annotate(model_path: str | Path, split_path: str | Path | None = None) -> di
     if not path.exists():
         return None
     split = load_test_split(card["family"], path)
-    got = evaluate_split(load(model_path), {k: split[k] for k in ("features", "states", "fuel")})
+    model = load(model_path)
+    if card["data"].get("own_data") == "test":
+        # The family's own data only ever tests this model: refresh its count and test metrics as it grows.
+        src = card["data"]["sources"][0]
+        if Path(src["dir"]).exists():
+            arrays, report = datagen.load(src["dir"], policy=card["data"]["accept_policy"])
+            card["data"]["sources"][0] = {"family": src["family"], "dir": src["dir"], **report}
+            card["data"]["dataset_size"] = int(len(arrays["seed"]))
+            card["data"]["split"]["test"] = int(len(arrays["seed"]))
+            card["metrics"]["test"] = evaluate_split(model, arrays)
+    got = evaluate_split(model, {k: split[k] for k in ("features", "states", "fuel")})
     got["split_file"] = f"tests/data/{path.name}"
     got["seeds"] = [int(split["seed"][0]), int(split["seed"][-1])]
     card["metrics"]["committed_test_split"] = got
