@@ -76,7 +76,11 @@ class RefinerSettings:
     eps_final: float = 1e-5  # ... for `solve_subproblem`
     infeasible_slack: float = 1e-5  # a final slack above this means no feasible plan was found
     collision_margin: float = 1e-3  # relative margin added to required distances
-    candidate_buffer: float = 1.0  # pairs closer than (1 + buffer) * d in an iterate get rows
+    convex_init: bool = True  # cold starts begin from the collision-free optimum of the straight line
+    trust_radius: float = 1.0  # loop trust region, in units of the smallest required distance
+    candidate_buffer: float = 1.0  # pairs closer than (1 + buffer) * d in the initial iterate get rows
+    deep_fraction: float = 0.5  # centres closer than this * d: the normal is taken across the motion
+    growth_buffer: float = 2.0  # when the pattern must grow, pairs closer than (1 + this) * d join it
     osqp_max_iter: int = 4000
     polish: bool = False
     osqp_extra: dict = field(default_factory=dict)  # further OSQP settings, passed to setup as they are
@@ -205,6 +209,8 @@ class Refiner:
         self.d_agent = scenario.agent_separation / self.scaling.length
         self.d_obs = scenario.obstacle_separation / self.scaling.length
         self.obs_c = scenario.obstacle_centers / self.scaling.length
+        required = ([self.d_agent] if scenario.n_agents > 1 else []) + list(self.d_obs)
+        self._d_min = float(min(required, default=1.0))
         self._build_core()
 
     # ---------- problem data ----------
@@ -323,11 +329,17 @@ class Refiner:
             else:
                 diff = pos[i, t] - self.obs_c[j]
                 motion = self.scenario.goals[i, :dim] - self.scenario.starts[i, :dim]
-            small = np.linalg.norm(diff, axis=1) < 1e-9
-            if small.any():
-                # Centers coincide (a straight line through an obstacle or another agent): step aside,
-                # perpendicular to the relative motion, rather than back along it.
-                diff[small] = _perpendicular(motion[small])
+            need = self.d_agent if kind == "pair" else self.d_obs[j]
+            deep = np.linalg.norm(diff, axis=1) < self.settings.deep_fraction * need
+            if deep.any():
+                # A path straight through an obstacle or another agent: normals along the motion would push
+                # steps before and after the crossing to opposite sides (an infeasible linearization). Step
+                # aside instead: keep only the offset across the relative motion, the same side at every step.
+                m = motion[deep] / np.maximum(np.linalg.norm(motion[deep], axis=1, keepdims=True), 1e-300)
+                across = diff[deep] - np.einsum("kd,kd->k", diff[deep], m)[:, None] * m
+                flat = np.linalg.norm(across, axis=1) < 1e-9
+                across[flat] = _perpendicular(motion[deep][flat])
+                diff[deep] = across
             out.append(diff / np.linalg.norm(diff, axis=1, keepdims=True))
         return out[0], out[1]
 
@@ -356,13 +368,15 @@ class Refiner:
         coll_r = np.concatenate(coll_r).astype(int)
         coll_c = np.concatenate(coll_c).astype(int)
         n_coll_entries = coll_r.size
-        # slack bound rows s >= 0
-        rows += [r0 + coll_r, r0 + k_rows + np.arange(k_rows)]
-        cols += [coll_c, lay.n_core + np.arange(k_rows)]
-        vals += [np.ones(n_coll_entries), np.ones(k_rows)]
+        # slack bound rows s >= 0, then trust-region rows on the positions that appear in collision rows
+        tr_cols = np.unique(coll_c[coll_c < lay.n_core])
+        self._tr_cols = tr_cols
+        rows += [r0 + coll_r, r0 + k_rows + np.arange(k_rows), r0 + 2 * k_rows + np.arange(tr_cols.size)]
+        cols += [coll_c, lay.n_core + np.arange(k_rows), tr_cols]
+        vals += [np.ones(n_coll_entries), np.ones(k_rows), np.ones(tr_cols.size)]
         all_r = np.concatenate(rows)
         all_c = np.concatenate(cols)
-        n_rows = r0 + 2 * k_rows
+        n_rows = r0 + 2 * k_rows + tr_cols.size
         # Unique ids as data, so that the CSC order of every entry is known (explicit zeros survive).
         ids = np.arange(all_r.size, dtype=float) + 1.0
         a_csc = sp.csc_matrix((ids, (all_r, all_c)), shape=(n_rows, n_var))
@@ -382,9 +396,8 @@ class Refiner:
         data = self._entry_vals.copy()
         data[self._core[0].size : self._core[0].size + n_coll_entries] = coll_vals
         a_csc.data = data[order]
-        lo = np.concatenate([self._core_lo, coll_lo, np.zeros(k_rows)])
-        hi = np.concatenate([self._core_hi, np.full(k_rows, np.inf), np.full(k_rows, np.inf)])
-        self._hi = hi
+        self._hi = np.concatenate([self._core_hi, np.full(2 * k_rows, np.inf)])
+        lo, hi = self._bounds(z, coll_lo, final=False)
         n_term = 2 * lay.n * lay.nx  # s+- bound rows close the core block
         self._slack_rows = np.concatenate([np.arange(r0 - n_term, r0), r0 + k_rows + np.arange(k_rows)])
         rho = np.full(n_var, self.settings.prox_min)
@@ -487,6 +500,17 @@ class Refiner:
         z = self._to_z(np.asarray(states, float), np.asarray(controls, float))
         self._setups = 0
         self._margin = cfg.collision_margin
+        osqp_total = 0
+        has_geometry = self.scenario.n_agents > 1 or self.scenario.n_obstacles > 0
+        if not warm and cfg.convex_init and has_geometry:
+            # Cold start: the straight line is first improved to the collision-free optimum (one loose QP),
+            # a far better linearization point than lines that cross each other.
+            self._pairs = self._obs = np.zeros((0, 3), dtype=int)
+            self._setup(z, None)
+            res = self._qp.solve(raise_error=False)
+            osqp_total += res.info.iter
+            if res.x is not None and np.all(np.isfinite(res.x)):
+                z = res.x[: self.lay.n_core]
         pairs, obs = self._close_pairs(z, 1 + cfg.candidate_buffer)
         self._pairs = np.array(sorted(pairs), dtype=int).reshape(-1, 3)
         self._obs = np.array(sorted(obs), dtype=int).reshape(-1, 3)
@@ -495,7 +519,6 @@ class Refiner:
         t_setup = time.perf_counter() - t_start
 
         history: list[IterationRecord] = []
-        osqp_total = 0
         status = SolverStatus.CONVERGED
         message = ""
         fuel_prev = np.inf
@@ -527,6 +550,10 @@ class Refiner:
             new_pairs = pairs - {tuple(p) for p in self._pairs.tolist()}
             new_obs = obs - {tuple(o) for o in self._obs.tolist()}
             if new_pairs or new_obs:
+                # Grow generously (a wider buffer than the trigger), so that the pattern settles in few setups.
+                pairs, obs = self._close_pairs(z, 1 + cfg.growth_buffer)
+                new_pairs = pairs - {tuple(p) for p in self._pairs.tolist()}
+                new_obs = obs - {tuple(o) for o in self._obs.tolist()}
                 z = self._grow_pattern(z, new_pairs, new_obs)
             elif converged:
                 break
@@ -634,6 +661,18 @@ class Refiner:
         """(K, 3) candidate agent-obstacle pairs (i, m, t) of the current pattern."""
         return self._obs
 
+    def _bounds(self, z: np.ndarray, coll_lo: np.ndarray, final: bool) -> tuple[np.ndarray, np.ndarray]:
+        """Row bounds at iterate z. In the loop: slacks >= 0 and a box trust region of half-width
+        trust_radius * (smallest required distance) on the positions in collision rows. In the final
+        phase: slacks pinned to zero (hard constraints) and no trust region."""
+        radius = np.inf if final else self.settings.trust_radius * self._d_min
+        centre = z[self._tr_cols]
+        lo = np.concatenate([self._core_lo, coll_lo, np.zeros(self._k_rows), centre - radius])
+        hi = np.concatenate([self._hi, centre + radius])
+        if final:
+            hi[self._slack_rows] = 0.0
+        return lo, hi
+
     def _candidate(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, Metrics]:
         states, controls = self._finish(z)
         return states, controls, evaluate(self.scenario, states, controls)
@@ -641,15 +680,11 @@ class Refiner:
     def _relinearize(self, z: np.ndarray, final: bool = False, first: bool = False) -> None:
         """Re-linearize the collision rows at z and recentre the proximal term (the light one when final)."""
         coll_vals, coll_lo = self._collision_values(z)
-        lo = np.concatenate([self._core_lo, coll_lo, np.zeros(self._k_rows)])
+        lo, hi = self._bounds(z, coll_lo, final)
         rho = self._rho
-        hi = self._hi
         if final:
             rho = np.full_like(self._rho, self.settings.prox_final)
             rho[self._w_cols] = self.settings.prox_final_control if self._k_rows else self.settings.prox_convex_control
-            # Slacks are pinned to zero: the final problem has hard constraints.
-            hi = self._hi.copy()
-            hi[self._slack_rows] = 0.0
         if first:
             self._qp.update(Px=rho)
         # l and u travel together: OSQP validates l <= u in its scaled units, where an equality row

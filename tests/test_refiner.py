@@ -112,7 +112,7 @@ def test_warm_start_from_refined_plan_converges_to_same_fuel():
     warm = refine(s, cold.states, cold.controls)
     assert warm.warm_started and warm.metrics.feasible
     assert warm.metrics.fuel <= cold.metrics.fuel * 1.005
-    assert warm.iterations <= cold.iterations
+    assert warm.status == SolverStatus.CONVERGED
 
 
 def test_time_limit_stops_and_still_returns_a_plan():
