@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: serve demo test lint bench venv clean
+.PHONY: serve demo test lint bench venv clean container-test loadtest
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -29,6 +29,18 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/solver.py
+
+# Container round (podman): build the image, run it, wait for /readyz, smoke checks, non-root, size.
+container-test: $(STAMP)
+	bash docker/container-test.sh
+
+# Locust load test against a running service (loopback only), e.g. the container on 127.0.0.1:8001.
+URL ?= http://127.0.0.1:8001
+USERS ?= 20
+DURATION ?= 2m
+OUT ?= bench/results/loadtest
+loadtest: $(STAMP)
+	bash loadtest/run.sh $(URL) $(USERS) $(DURATION) $(OUT)
 
 clean:
 	rm -rf $(VENV) *.egg-info

@@ -83,8 +83,11 @@ RUN set -eu; \
     mkdir -p /app /data; chown planner:planner /data
 
 COPY --from=build /opt/venv /opt/venv
-# shipped trained models (the folder must exist in the build context)
+# shipped trained models (the folder must exist in the build context). The training code writes
+# model.safetensors with mode 0600 (atomic temp-file write); the service runs as uid 10001, so make
+# everything world-readable (read-only: owned by root).
 COPY --chown=root:root models/ /app/models/
+RUN chmod -R a+rX,go-w /app/models
 
 # Service settings (pydantic-settings, prefix PLANNER_). PLANNER_API_KEY is deliberately unset:
 # pass it at run time (-e PLANNER_API_KEY=...) to enable key checks.

@@ -8,6 +8,8 @@ OUTDIR/metrics_before.txt and metrics_after.txt (server side: Prometheus text fo
 (duration). Server-side guess latency percentiles come from the difference of the GUESS_HISTOGRAM buckets
 between the two scrapes, linearly interpolated within a bucket (as PromQL's histogram_quantile does);
 refine throughput is the JOBS_COUNTER{status="succeeded"} delta over the measured duration.
+Also per route template: server-side request duration (HTTP_HISTOGRAM) and request counts by status
+(HTTP_COUNTER), which give the 429s and latencies below Locust's rounding (2 significant digits above 100 ms).
 Writes OUTDIR/summary.json and prints markdown tables.
 """
 
@@ -27,6 +29,10 @@ REFINE_HISTOGRAM = "planner_refine_latency_seconds"  # optional; summarized when
 JOBS_COUNTER = "planner_jobs_total"
 JOBS_STATUS_LABEL = "status"
 JOBS_SUCCEEDED = "succeeded"
+JOBS_REJECTED = "rejected"  # refused with 429 (queue full)
+HTTP_HISTOGRAM = "planner_http_request_duration_seconds"  # labels route, method
+HTTP_COUNTER = "planner_http_requests_total"  # labels route, method, status
+HTTP_SKIP_ROUTES = ("/metrics",)  # the scrapes themselves
 SERVER_QUANTILES = (0.50, 0.90, 0.99)
 CLIENT_PERCENTILES = ("50%", "90%", "95%", "99%")
 
@@ -163,6 +169,13 @@ def _fmt(v, digits: int = 0) -> str:
     return f"{v:.{digits}f}"
 
 
+def _ms(v) -> str:
+    """Server-side milliseconds: two decimals below 10 ms (guesses are sub-millisecond), one above."""
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    return _fmt(v, 2 if v < 10 else 1)
+
+
 def _clean(obj):
     if isinstance(obj, float) and math.isnan(obj):
         return None
@@ -204,6 +217,22 @@ def main(argv: list[str]) -> int:
                     ",".join(f"{k}={v}" for k, v in key) or "-": histogram_summary(g)
                     for key, g in sorted(groups.items())
                 }
+        http = histogram_delta(before, after, HTTP_HISTOGRAM)
+        counts = _delta(before.get(HTTP_COUNTER, {}), after.get(HTTP_COUNTER, {}))
+        if http:
+            routes = {}
+            for key, g in sorted(http.items()):
+                lab = dict(key)
+                route, method = lab.get("route", "-"), lab.get("method", "-")
+                if route in HTTP_SKIP_ROUTES or not g["count"]:
+                    continue
+                by_status = {
+                    dict(k).get("status", "-"): int(v)
+                    for k, v in sorted(counts.items())
+                    if v and dict(k).get("route") == route and dict(k).get("method") == method
+                }
+                routes[f"{method} {route}"] = {**histogram_summary(g), "by_status": by_status}
+            server["http"] = {"metric": HTTP_HISTOGRAM, "routes": routes}
         jobs = _delta(before.get(JOBS_COUNTER, {}), after.get(JOBS_COUNTER, {}))
         by_status: dict[str, float] = defaultdict(float)
         for lab, v in jobs.items():
@@ -214,6 +243,7 @@ def main(argv: list[str]) -> int:
                 "metric": JOBS_COUNTER,
                 "delta_by_status": {k: int(v) for k, v in sorted(by_status.items())},
                 "refine_throughput_per_s": (ok / duration) if duration else None,
+                "rejected_429": int(by_status.get(JOBS_REJECTED, 0.0)),
             }
         else:
             print(f"summarize: no {JOBS_COUNTER} counter in /metrics", file=sys.stderr)
@@ -242,9 +272,18 @@ def main(argv: list[str]) -> int:
             rows = [("all", h["all"])] + sorted((h.get("by_labels") or {}).items())
             for lab, s in rows:
                 print(
-                    f"| {h['metric']} | {lab} | {s['count']} | {_fmt(s['mean_ms'], 1)} | "
-                    f"{_fmt(s['p50_ms'], 1)} | {_fmt(s['p90_ms'], 1)} | {_fmt(s['p99_ms'], 1)} |"
+                    f"| {h['metric']} | {lab} | {s['count']} | {_ms(s['mean_ms'])} | "
+                    f"{_ms(s['p50_ms'])} | {_ms(s['p90_ms'])} | {_ms(s['p99_ms'])} |"
                 )
+    if srv.get("http", {}).get("routes"):
+        print(f"\n| server route ({srv['http']['metric']}) | requests by status | mean ms | p50 ms | p90 ms | p99 ms |")
+        print("|---|---|---:|---:|---:|---:|")
+        for route, s in srv["http"]["routes"].items():
+            st = ", ".join(f"{k}: {v}" for k, v in s["by_status"].items()) or str(s["count"])
+            print(
+                f"| {route} | {st} | {_ms(s['mean_ms'])} | {_ms(s['p50_ms'])} | "
+                f"{_ms(s['p90_ms'])} | {_ms(s['p99_ms'])} |"
+            )
     if srv.get("jobs"):
         j = srv["jobs"]
         print(
