@@ -131,32 +131,18 @@ def cmd_serve(args: argparse.Namespace) -> None:
     serve(host=args.host, port=args.port)
 
 
-def cmd_datagen(args: argparse.Namespace) -> None:
-    from planner.learning import datagen
+def _delegate(module: str, function: str = "main"):
+    """Subcommands of the learning pipeline parse their own arguments (see `planner COMMAND --help`)."""
 
-    datagen.run(args.family, n=args.n, seed=args.seed, out_dir=args.out, workers=args.workers)
+    def run(args: argparse.Namespace) -> None:
+        import importlib
 
+        rest = args.rest[1:] if args.rest[:1] == ["--"] else args.rest
+        code = getattr(importlib.import_module(module), function)(rest)
+        if code:
+            raise SystemExit(code)
 
-def cmd_train(args: argparse.Namespace) -> None:
-    from planner.learning import train
-
-    hidden = [args.width] * args.depth
-    train.train(
-        args.family, data_dir=args.data, out_dir=args.out, hidden=hidden, dropout=args.dropout, seed=args.seed,
-        max_samples=args.max_samples, residual=args.residual, epochs=args.epochs,
-    )
-
-
-def cmd_sweep(args: argparse.Namespace) -> None:
-    from planner.learning import train
-
-    train.sweep(args.family, data_dir=args.data, out=args.out)
-
-
-def cmd_report(args: argparse.Namespace) -> None:
-    from planner.learning import report
-
-    report.build(out=args.out)
+    return run
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -198,40 +184,32 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--port", type=int, default=None)
     s.set_defaults(func=cmd_serve)
 
-    s = sub.add_parser("datagen", help="generate training data with the refiner")
-    s.add_argument("family")
-    s.add_argument("--n", type=int, required=True)
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--out", required=True)
-    s.add_argument("--workers", type=int, default=None)
-    s.set_defaults(func=cmd_datagen)
-
-    s = sub.add_parser("train", help="train the MLP of a family")
-    s.add_argument("family")
-    s.add_argument("--data", required=True)
-    s.add_argument("--out", required=True)
-    s.add_argument("--depth", type=int, default=4)
-    s.add_argument("--width", type=int, default=100)
-    s.add_argument("--dropout", type=float, default=0.5)
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--epochs", type=int, default=None)
-    s.add_argument("--max-samples", type=int, default=None)
-    s.add_argument("--residual", action=argparse.BooleanOptionalAction, default=None)
-    s.set_defaults(func=cmd_train)
-
-    s = sub.add_parser("sweep", help="depth/width sweep (paper Fig. 2)")
-    s.add_argument("family")
-    s.add_argument("--data", required=True)
-    s.add_argument("--out", default="reports/sweep.json")
-    s.set_defaults(func=cmd_sweep)
-
-    s = sub.add_parser("report", help="regenerate reports/paper.md")
-    s.add_argument("--out", default="reports/paper.md")
-    s.set_defaults(func=cmd_report)
+    for name, text in (
+        ("datagen", "generate training data with the refiner"),
+        ("train", "train the MLP of a family"),
+        ("sweep", "depth/width sweep (paper Fig. 2)"),
+        ("report", "regenerate reports/paper.md"),
+    ):
+        module, function = _DELEGATED[name]
+        s = sub.add_parser(name, help=text, add_help=False)
+        s.add_argument("rest", nargs=argparse.REMAINDER)
+        s.set_defaults(func=_delegate(module, function))
     return p
 
 
+_DELEGATED = {
+    "datagen": ("planner.learning.datagen", "main"),
+    "train": ("planner.learning.train", "main"),
+    "sweep": ("planner.learning.train", "sweep_main"),
+    "report": ("planner.learning.report", "main"),
+}
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] in _DELEGATED:  # these parse their own arguments, --help included
+        module, function = _DELEGATED[argv[0]]
+        argv = [argv[0], "--", *argv[1:]]
     args = build_parser().parse_args(argv)
     try:
         args.func(args)

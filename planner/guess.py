@@ -9,6 +9,7 @@ directory (`load_models`, cached); inference is a numpy forward pass (no torch a
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from dataclasses import dataclass, field
@@ -79,6 +80,20 @@ class ModelInfo:
 
 _CACHE: dict[str, list] = {}
 _LOCK = threading.Lock()
+_THREADPOOLS = None
+
+
+def single_thread():
+    """Context manager that limits BLAS to one thread: one sample's small matmuls run 10x faster (and with far
+    less jitter) than with a multi-threaded BLAS on a busy machine. A no-op without threadpoolctl."""
+    global _THREADPOOLS
+    try:
+        from threadpoolctl import ThreadpoolController
+    except ImportError:  # pragma: no cover - optional
+        return contextlib.nullcontext()
+    if _THREADPOOLS is None:
+        _THREADPOOLS = ThreadpoolController()
+    return _THREADPOOLS.limit(limits=1, user_api="blas")
 
 
 def load_models(model_dir: str | Path | None = None, reload: bool = False) -> list:
@@ -136,11 +151,12 @@ def guess(scenario: Scenario, model_dir: str | Path | None = None, model: str | 
         why = f"no model named {model!r} matches" if model else "no model covers this scenario"
         return Guess("interpolation", None, None, states, controls, evaluate(scenario, states, controls), latency,
                      f"{why} (dynamics, agents, horizon, dt, obstacles); straight-line interpolation")
-    t0 = time.perf_counter()
-    states, _ = m.predict(features(scenario)[None])
-    states = states[0]
-    states[:, 0] = scenario.starts
-    states[:, -1] = scenario.goals
-    controls = m.controls(states)  # least squares on the dynamics (exact for dynamics-layer models)
-    latency = (time.perf_counter() - t0) * 1e3
+    with single_thread():
+        t0 = time.perf_counter()
+        states, _ = m.predict(features(scenario)[None])
+        states = states[0]
+        states[:, 0] = scenario.starts
+        states[:, -1] = scenario.goals
+        controls = m.controls(states)  # least squares on the dynamics (exact for dynamics-layer models)
+        latency = (time.perf_counter() - t0) * 1e3
     return Guess("mlp", m.family, m.name, states, controls, evaluate(scenario, states, controls), latency)

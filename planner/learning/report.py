@@ -37,10 +37,13 @@ NOTES = {
     "on its own optimal transfer costs about a tenth of that fuel but collides; the refiner started from the "
     "per-agent network's guess resolves the collisions and lands on a feasible plan that is far cheaper than the "
     "cold start's (hybrid table below). So 'network fuel vs ground truth' is far below 1 here, and the RMSE against "
-    "the cold-start plans is large: they are a different, costlier solution, not the optimum.",
+    "the cold-start plans is large: they are a different, costlier solution, not the optimum. The paper's "
+    "architecture (a joint network over all ten deputies) was not trained for pro-10: 20 instances were all this "
+    "machine could solve (about a minute each), against the paper's 30k.",
 }
 # Families whose cold solves cost minutes: the cold side of the hybrid table is the datagen record.
-COLD_RECORDED = ("pro-10",)
+COLD_RECORDED: tuple[str, ...] = ()  # e.g. ("pro-10",) when its cold solves are too slow to repeat
+NO_ORACLE = ("pro-10",)  # its ground truth is the cold-start plan itself (see NOTES)
 TARGETS_TEXT = {
     "rmse": "di2d-1 state RMSE <= 0.0129 (paper), aim 0.005",
     "fuel10": "di2d-10 network fuel within 10 % of ground truth",
@@ -90,8 +93,11 @@ def network_eval(model, split: dict, scenarios: list[Scenario]) -> dict:
     mets = [evaluate(sc, pred[j], controls[j]) for j, sc in enumerate(scenarios)]
     rel = np.array([[m.relative_violations.dynamics, m.relative_violations.control, m.relative_violations.collision,
                      m.relative_violations.obstacle] for m in mets])
+    from planner.guess import single_thread
+
     one = split["features"][:1]
-    t_one = _timeit(lambda: model.predict(one), 300)
+    with single_thread():
+        t_one = _timeit(lambda: model.predict(one), 300)
     reps = int(np.ceil(2000 / len(split["features"])))
     batch = np.tile(split["features"], (reps, 1))[:2000]
     t_batch = _timeit(lambda: model.predict(batch), 5)
@@ -302,6 +308,8 @@ def build(out: str | Path = "reports/paper.md", model_dir: str | Path = "models"
       "controls: for the paper's architecture (which predicts states) the least-squares fit of the dynamics to "
       "the predicted states; for ours (dynamics layer) the predicted controls, whose rollout are the predicted "
       "states exactly. p: Welch two-sample t-test, network fuel vs ground-truth fuel.")
+    w("- **Inference time**: `model.predict` in numpy, median; one sample with BLAS limited to one thread (as "
+      "`planner.guess.guess` runs it), a batch of 2000 with the default BLAS threads.")
     w("- **Violations** of the network plan: relative, as in `planner.metrics` (dynamics residual / state scale, "
       "control excess / u_max, collision and obstacle shortfall / required distance). *Feasible* = all <= 1e-6.")
     w("- **Ground truth**: the refiner from a cold start. Instances whose final plan violates any constraint by "
@@ -335,6 +343,14 @@ def build(out: str | Path = "reports/paper.md", model_dir: str | Path = "models"
               f"{', '.join(f'{k} {v}' for k, v in sorted(s['status_counts'].items()))} | {s['accepted']} "
               f"({s['policy']}) | {used} | {want[fam] if own else ''} | {_fmt(s['median_solve_s'] * 1e3)} ms |")
     w("")
+
+    hashes = sorted({h for m in models for src in m.card["data"]["sources"] for h in src.get("refiner_hashes", [])})
+    from planner.learning.datagen import refiner_hash
+
+    w(f"Ground truth was solved by refiner version(s) {', '.join(hashes)} (sha256 prefix of planner/refiner.py); "
+      f"the hybrid tables below use the current refiner, {refiner_hash()}. The full datasets are regenerated, not "
+      "committed; sizes below 100k (di2d-10) and 30k (pro-10) are what this shared 2-core machine reached in the "
+      "session (bench/results/datagen.json: di2d-10 at ~0.2-0.3 s per cold solve projects 100k to about 3 h).\n")
 
     # ---- per family ----
     ex_preds = {}
@@ -389,7 +405,8 @@ def build(out: str | Path = "reports/paper.md", model_dir: str | Path = "models"
         if default:
             k = min(hybrid_n[fam], len(scen))
             rec = split if fam in COLD_RECORDED else None
-            hy = hybrid_eval(default[0], scen[:k], split["fuel"], rec, oracle=None if rec is not None else split)
+            hy = hybrid_eval(default[0], scen[:k], split["fuel"], rec,
+                             oracle=None if (rec is not None or fam in NO_ORACLE) else split)
             hy["cold_recorded"] = rec is not None
             fnum["hybrid"] = hy
             c, h = hy["cold"], hy["warm"]
