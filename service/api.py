@@ -193,6 +193,18 @@ ERRORS = {
 
 # ---------- routes ----------
 
+async def _admit(request: Request, model):
+    """Shared front of the refining routes: parse the body, check queue capacity (429), resolve the options
+    and compute the guess. Returns (service state, request, options, guess)."""
+    svc = state(request)
+    req = await parse_body(request, model)
+    try:
+        svc.jobs.check_capacity()
+    except QueueFull as exc:
+        raise queue_full(exc) from None
+    return svc, req, resolve_options(request, req.options), guess_for(request, req.scenario)
+
+
 v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_api_key)], responses={401: ERRORS[401]})
 ops = APIRouter()
 
@@ -209,14 +221,7 @@ ops = APIRouter()
     openapi_extra=body_doc(schemas.PlanRequest, _plan_examples({"warm_start": True, "max_iterations": 40})),
 )
 async def create_plan(request: Request) -> Response:
-    svc = state(request)
-    req = await parse_body(request, schemas.PlanRequest)
-    try:
-        svc.jobs.check_capacity()
-    except QueueFull as exc:
-        raise queue_full(exc) from None
-    options = resolve_options(request, req.options)
-    guess = guess_for(request, req.scenario)
+    svc, req, options, guess = await _admit(request, schemas.PlanRequest)
     scenario_doc = req.scenario.model_dump(mode="json")
     job = Job(
         id=new_id(),
@@ -351,14 +356,7 @@ async def post_guess(request: Request) -> Response:
     openapi_extra=body_doc(schemas.SolveRequest, _plan_examples({"max_iterations": 40, "timeout_s": 20})),
 )
 async def post_solve(request: Request) -> Response:
-    svc = state(request)
-    req = await parse_body(request, schemas.SolveRequest)
-    try:
-        svc.jobs.check_capacity()
-    except QueueFull as exc:
-        raise queue_full(exc) from None
-    options = resolve_options(request, req.options)
-    guess = guess_for(request, req.scenario)
+    svc, req, options, guess = await _admit(request, schemas.SolveRequest)
     job = Job(
         id=new_id(),
         scenario=req.scenario.model_dump(mode="json"),
