@@ -18,6 +18,7 @@ import numpy as np
 from planner.families import FAMILIES, sample
 from planner.reference import cvxpy_scp
 from planner.refiner import SolverStatus, refine
+from planner.sysinfo import cpu_model, load_average
 
 
 def stats(values) -> dict:
@@ -74,7 +75,8 @@ def main() -> None:
     p.add_argument("--out", default="bench/results/solver.json")
     args = p.parse_args()
     out = {
-        "machine": f"{platform.node()} {platform.machine()} {os.cpu_count()} cores, {platform.python_version()}",
+        "machine": f"{cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+        f"load average {load_average():.1f} at start",
         "date": time.strftime("%Y-%m-%d %H:%M"),
         "families": {},
     }

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import time
 from pathlib import Path
 
@@ -19,6 +18,7 @@ from planner.learning.datagen import git_commit
 from planner.learning.features import baseline_maps, baseline_states, signature
 from planner.learning.train import load_test_split, state_errors
 from planner.scenario import Scenario
+from planner.sysinfo import cpu_model, load_average
 
 ROOT = Path(__file__).resolve().parents[2]
 FAMILIES = ("di2d-1", "di2d-10", "pro-1", "pro-10")
@@ -263,16 +263,7 @@ def fig_sweep(path, sweep: dict) -> None:
 # ---------------- the report ----------------
 
 def _machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    return f"{cpu}, {os.cpu_count()} cores, load average {load:.1f} at start (shared machine)"
+    return f"{cpu_model()}, {os.cpu_count()} cores, load average {load_average():.1f} at start (shared machine)"
 
 
 def build(out: str | Path = "reports/paper.md", model_dir: str | Path = "models", hybrid_n: dict | None = None,
