@@ -56,31 +56,32 @@ class RefinerSettings:
 
     max_iterations: int = 40
     time_limit_s: float | None = None
-    prox_weight: float = 0.2  # trust-region weight on positions that appear in collision rows
+    prox_weight: float = 1.0  # trust-region weight on positions that appear in collision rows
     prox_min: float = 1e-3  # small proximal weight on every variable, for a strongly convex QP
     penalty: float = 1e2  # M: exact-penalty weight on slacks
-    prox_control: float = 1e-3  # proximal weight on controls (non-dimensional w)
+    prox_control: float = 0.05  # proximal weight on controls (non-dimensional w)
     convex_loop: bool = False
     prox_final: float = 1e-3  # proximal weight in the final phase (states and slacks)
     prox_final_control: float = 1.0  # ... on the controls, after an SCP loop (the centre is near-optimal)
     prox_convex_control: float = 0.05  # ... on the controls without collision rows (the centre is the cold start)
     final_eps: tuple[float, ...] = (1e-4,) + (1e-5,) * 9  # OSQP tolerances of the final proximal solves
     final_step_tol: float = 1e-7  # a polished final solve that moves the controls less than this ends the phase
+    final_fuel_tol: float = 1e-4  # with collision rows: relative fuel change between final solves that ends the phase
     accept_polished: bool = False  # with collision rows, let the first polished final solve end the phase
-    step_tol: float = 2e-3  # largest position change (units of L) that counts as converged
-    fuel_tol: float = 1e-3  # relative fuel change that counts as converged
+    step_tol: float = 1e-2  # largest position change (units of L) that counts as converged
+    fuel_tol: float = 3e-3  # relative fuel change that counts as converged
     slack_tol: float = 1e-3  # largest slack tolerated in the loop (ADMM accuracy there is eps_loose)
     eps_loose: float = 1e-3  # OSQP tolerance during the SCP loop
-    eps_tight: float = 1e-4  # ... once the position step falls below switch_step
+    eps_tight: float = 1e-3  # ... once the position step falls below switch_step
     switch_step: float = 1e-2
     eps_final: float = 1e-5  # ... for `solve_subproblem`
     infeasible_slack: float = 1e-5  # a final slack above this means no feasible plan was found
     collision_margin: float = 1e-3  # relative margin added to required distances
     convex_init: bool = True  # cold starts begin from the collision-free optimum of the straight line
     trust_radius: float = 1.0  # loop trust region, in units of the smallest required distance
-    candidate_buffer: float = 1.0  # pairs closer than (1 + buffer) * d in the initial iterate get rows
+    candidate_buffer: float = 0.5  # pairs closer than (1 + buffer) * d in the initial iterate get rows
     deep_fraction: float = 0.5  # centres closer than this * d: the normal is taken across the motion
-    growth_buffer: float = 2.0  # when the pattern must grow, pairs closer than (1 + this) * d join it
+    growth_buffer: float = 1.0  # when the pattern must grow, pairs closer than (1 + this) * d join it
     osqp_max_iter: int = 4000
     polish: bool = False
     osqp_extra: dict = field(default_factory=dict)  # further OSQP settings, passed to setup as they are
@@ -590,6 +591,11 @@ class Refiner:
                     step <= cfg.final_step_tol * self.scaling.w_max or (self._k_rows and cfg.accept_polished)
                 ):
                     break
+                prev, last = candidates[-2][2], candidates[-1][2]
+                if self._k_rows and prev.feasible and last.feasible and (
+                    abs(prev.fuel - last.fuel) <= cfg.final_fuel_tol * last.fuel
+                ):
+                    break  # after an SCP loop, a feasible plan whose fuel has stopped moving is final
             if self._k_rows and not any(c[2].feasible for c in candidates):
                 # ADMM residuals exceeded the margin: one more solve about the best candidate, wider margin.
                 best = min(candidates, key=lambda c: c[2].relative_violations.max())
