@@ -26,9 +26,9 @@ def stats(values) -> dict:
     return {"median": float(np.median(v)), "p90": float(np.percentile(v, 90))}
 
 
-def run_family(family: str, n: int, baseline_n: int, seed0: int) -> dict:
+def run_family(family: str, n: int, baseline_n: int, seed0: int, check_n: int = 0) -> dict:
     ours, base = [], []
-    for k in range(n):
+    for k in range(max(n, check_n)):
         s = sample(family, seed0 + k)
         r = refine(s)
         ours.append(
@@ -42,16 +42,21 @@ def run_family(family: str, n: int, baseline_n: int, seed0: int) -> dict:
                 "ok": r.status == SolverStatus.CONVERGED and r.metrics.feasible,
             }
         )
+        if k >= n:
+            continue  # beyond n: feasibility check only, kept out of the timing statistics
         if k < baseline_n:
             b = cvxpy_scp(s)
             base.append(
                 {"seed": seed0 + k, "wall_s": b.wall_s, "iterations": b.iterations, "fuel": b.fuel,
                  "feasible": b.feasible, "max_rel_violation": b.max_relative_violation}
             )
+    checked = ours
+    ours = ours[:n]
     paired = ours[: len(base)]
     result = {
         "instances": n,
         "converged_and_feasible": sum(o["ok"] for o in ours),
+        "feasibility_check": {"instances": len(checked), "converged_and_feasible": sum(o["ok"] for o in checked)},
         "ours": {key: stats([o[key] for o in ours]) for key in ("wall_s", "iterations", "osqp_iterations", "fuel",
                                                                   "max_rel_violation")},
     }
@@ -71,6 +76,7 @@ def main() -> None:
     p.add_argument("--n", type=int, default=50)
     p.add_argument("--baseline-n", type=int, default=10, help="instances also run through the cvxpy baseline")
     p.add_argument("--families", default=",".join(FAMILIES))
+    p.add_argument("--check-n", type=int, default=0, help="instances (from the same seeds) checked for feasibility only")
     p.add_argument("--seed", type=int, default=10_000)
     p.add_argument("--out", default="bench/results/solver.json")
     args = p.parse_args()
@@ -83,11 +89,11 @@ def main() -> None:
     print(f"{'family':8} {'ok':>7} {'med ms':>8} {'p90 ms':>8} {'SCP it':>6} {'OSQP it':>7} {'fuel':>9} "
           f"{'base ms':>8} {'speedup':>7} {'fuel/base':>9}")
     for family in args.families.split(","):
-        r = run_family(family, args.n, min(args.baseline_n, args.n), args.seed)
+        r = run_family(family, args.n, min(args.baseline_n, args.n), args.seed, args.check_n)
         out["families"][family] = r
-        o, b = r["ours"], r.get("baseline")
+        o, b, check = r["ours"], r.get("baseline"), r["feasibility_check"]
         print(
-            f"{family:8} {r['converged_and_feasible']:3d}/{r['instances']:<3d} {o['wall_s']['median'] * 1e3:8.1f} "
+            f"{family:8} {check['converged_and_feasible']:3d}/{check['instances']:<3d} {o['wall_s']['median'] * 1e3:8.1f} "
             f"{o['wall_s']['p90'] * 1e3:8.1f} {o['iterations']['median']:6.1f} {o['osqp_iterations']['median']:7.0f} "
             f"{o['fuel']['median']:9.5g} "
             + (f"{b['wall_s']['median'] * 1e3:8.1f} {r['speedup_median']:7.2f} {r['fuel_ratio_mean']:9.4f}" if b else ""),
