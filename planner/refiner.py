@@ -67,6 +67,7 @@ class RefinerSettings:
     final_eps: tuple[float, ...] = (1e-4,) + (1e-5,) * 9  # OSQP tolerances of the final proximal solves
     final_step_tol: float = 1e-7  # a polished final solve that moves the controls less than this ends the phase
     final_fuel_tol: float = 1e-4  # with collision rows: relative fuel change between final solves that ends the phase
+    convex_fuel_tol: float = 1e-6  # ... and without collision rows
     accept_polished: bool = False  # with collision rows, let the first polished final solve end the phase
     step_tol: float = 1e-2  # largest position change (units of L) that counts as converged
     fuel_tol: float = 3e-3  # relative fuel change that counts as converged
@@ -207,6 +208,8 @@ class Refiner:
         self.a_s = self.a * sc[None, :] / sc[:, None]  # D^-1 A D
         self.b_s = self.b * self.scaling.u_ref / sc[:, None]  # D^-1 B u_ref
         self.lay = _Layout(scenario.n_agents, scenario.horizon, scenario.nx, scenario.nu)
+        self._g = control_to_final(self.a, self.b, scenario.horizon)  # (nx, T*nu): u -> x(T)
+        self._a_t = np.linalg.matrix_power(self.a, scenario.horizon)  # (nx, nx): x(0) -> x(T)
         self.d_agent = scenario.agent_separation / self.scaling.length
         self.d_obs = scenario.obstacle_separation / self.scaling.length
         self.obs_c = scenario.obstacle_centers / self.scaling.length
@@ -592,10 +595,9 @@ class Refiner:
                 ):
                     break
                 prev, last = candidates[-2][2], candidates[-1][2]
-                if self._k_rows and prev.feasible and last.feasible and (
-                    abs(prev.fuel - last.fuel) <= cfg.final_fuel_tol * last.fuel
-                ):
-                    break  # after an SCP loop, a feasible plan whose fuel has stopped moving is final
+                fuel_tol = cfg.final_fuel_tol if self._k_rows else cfg.convex_fuel_tol
+                if prev.feasible and last.feasible and abs(prev.fuel - last.fuel) <= fuel_tol * last.fuel:
+                    break  # a feasible plan whose fuel has stopped moving is final
             if self._k_rows and not any(c[2].feasible for c in candidates):
                 # ADMM residuals exceeded the margin: one more solve about the best candidate, wider margin.
                 best = min(candidates, key=lambda c: c[2].relative_violations.max())
@@ -718,29 +720,25 @@ class Refiner:
         return z
 
     def _finish(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Exact plan from the QP iterate: clip controls, roll out, correct x(T) on unsaturated controls."""
+        """Exact plan from the QP iterate: clip controls, correct x(T) by a minimum-norm change of the
+        unsaturated controls (x(T) = A^T x(0) + G u is exact and cheap), then roll out once."""
         s = self.scenario
         _, controls = self._from_z(z)
-        controls = np.clip(controls, -s.u_max, s.u_max)
-        g = control_to_final(self.a, self.b, s.horizon)  # (nx, T*nu)
+        u = np.clip(controls, -s.u_max, s.u_max).reshape(s.n_agents, -1)  # (N, T*nu)
+        g, a_t, scale = self._g, self._a_t, self.scaling.state
         for _ in range(3):
-            states = rollout(self.a, self.b, s.starts, controls)
-            err = s.goals - states[:, -1]  # (N, nx)
-            if np.all(np.abs(err) / self.scaling.state <= 1e-12):
+            err = s.goals - s.starts @ a_t.T - u @ g.T  # (N, nx)
+            if np.all(np.abs(err) / scale <= 1e-12):
                 break
             for i in range(s.n_agents):
-                u = controls[i].ravel()
-                free = np.abs(u) < s.u_max * (1 - 1e-9)
-                cols = g[:, free] if free.sum() >= s.nx else g
-                delta, *_ = np.linalg.lstsq(cols * self.scaling.u_ref / self.scaling.state[:, None],
-                                            err[i] / self.scaling.state, rcond=None)
-                if free.sum() >= s.nx:
-                    u[free] += delta * self.scaling.u_ref
-                else:
-                    u += delta * self.scaling.u_ref
-                controls[i] = np.clip(u, -s.u_max, s.u_max).reshape(s.horizon, s.nu)
-        states = rollout(self.a, self.b, s.starts, controls)
-        return states, controls
+                free = np.abs(u[i]) < s.u_max * (1 - 1e-9)
+                if free.sum() < s.nx:
+                    free[:] = True
+                delta, *_ = np.linalg.lstsq(g[:, free] / scale[:, None], err[i] / scale, rcond=None)
+                u[i, free] += delta
+                u[i] = np.clip(u[i], -s.u_max, s.u_max)
+        controls = u.reshape(s.n_agents, s.horizon, s.nu)
+        return rollout(self.a, self.b, s.starts, controls), controls
 
 
 def refine(
