@@ -75,6 +75,8 @@ class RefinerSettings:
     eps_loose: float = 1e-3  # OSQP tolerance during the SCP loop
     eps_tight: float = 1e-3  # ... once the position step falls below switch_step
     switch_step: float = 1e-2
+    stall_iterations: int = 15  # a loop still running after this many iterations ...
+    eps_stalled: float = 1e-4  # ... continues at this tolerance
     eps_final: float = 1e-5  # ... for `solve_subproblem`
     infeasible_slack: float = 1e-5  # a final slack above this means no feasible plan was found
     collision_margin: float = 1e-3  # relative margin added to required distances
@@ -563,8 +565,10 @@ class Refiner:
                 break
             else:
                 self._relinearize(z)
-            if step <= cfg.switch_step and eps > cfg.eps_tight:
-                eps = cfg.eps_tight  # the iterate settles: a tighter tolerance stops ADMM jitter
+            target = cfg.eps_stalled if it >= cfg.stall_iterations else (
+                cfg.eps_tight if step <= cfg.switch_step else eps)
+            if target < eps:
+                eps = target  # a tighter tolerance stops ADMM jitter that keeps the loop from settling
                 self._qp.update_settings(eps_abs=eps, eps_rel=eps)
         else:
             if self._k_rows:
