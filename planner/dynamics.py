@@ -69,3 +69,18 @@ def control_to_final(a: np.ndarray, b: np.ndarray, horizon: int) -> np.ndarray:
         blocks.append(power @ b)
         power = a @ power
     return np.hstack(blocks[::-1])
+
+
+def rollout_maps(a: np.ndarray, b: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """(Phi: ((T+1)*nx, nx), Gamma: ((T+1)*nx, T*nu)) with the stacked states x(0..T) = Phi x(0) + Gamma u,
+    u the stacked controls u(0..T-1): a rollout as one matrix product."""
+    nx, nu = b.shape
+    phi = np.zeros(((horizon + 1) * nx, nx))
+    gamma = np.zeros(((horizon + 1) * nx, horizon * nu))
+    phi[:nx] = np.eye(nx)
+    for t in range(horizon):
+        rows, prev = slice((t + 1) * nx, (t + 2) * nx), slice(t * nx, (t + 1) * nx)
+        phi[rows] = a @ phi[prev]
+        gamma[rows] = a @ gamma[prev]
+        gamma[rows, t * nu : (t + 1) * nu] = b
+    return phi, gamma

@@ -36,7 +36,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from planner.dynamics import control_to_final, discrete, rollout
+from planner.dynamics import control_to_final, discrete, rollout_maps
 from planner.guess import interpolation
 from planner.metrics import Metrics, evaluate, state_scale
 from planner.scenario import Scenario
@@ -212,6 +212,7 @@ class Refiner:
         self.lay = _Layout(scenario.n_agents, scenario.horizon, scenario.nx, scenario.nu)
         self._g = control_to_final(self.a, self.b, scenario.horizon)  # (nx, T*nu): u -> x(T)
         self._a_t = np.linalg.matrix_power(self.a, scenario.horizon)  # (nx, nx): x(0) -> x(T)
+        self._phi, self._gamma = rollout_maps(self.a, self.b, scenario.horizon)
         self.d_agent = scenario.agent_separation / self.scaling.length
         self.d_obs = scenario.obstacle_separation / self.scaling.length
         self.obs_c = scenario.obstacle_centers / self.scaling.length
@@ -741,8 +742,8 @@ class Refiner:
                 delta, *_ = np.linalg.lstsq(g[:, free] / scale[:, None], err[i] / scale, rcond=None)
                 u[i, free] += delta
                 u[i] = np.clip(u[i], -s.u_max, s.u_max)
-        controls = u.reshape(s.n_agents, s.horizon, s.nu)
-        return rollout(self.a, self.b, s.starts, controls), controls
+        states = (s.starts @ self._phi.T + u @ self._gamma.T).reshape(s.n_agents, s.horizon + 1, s.nx)
+        return states, u.reshape(s.n_agents, s.horizon, s.nu)
 
 
 def refine(

@@ -52,3 +52,14 @@ def test_free_pro_stays_on_its_orbit():
     states = rollout(a, b, s.starts, np.zeros((1, s.horizon, 3)))
     # a PRO is periodic: after one orbit (T steps) the deputy is back where it started
     np.testing.assert_allclose(states[0, -1], s.starts[0], atol=1e-9 * np.abs(s.starts).max())
+
+
+def test_rollout_maps_match_the_step_by_step_rollout():
+    from planner.dynamics import rollout_maps
+
+    s = sample("pro-10", 1)
+    a, b = discrete(s)
+    u = np.random.default_rng(0).normal(scale=1e-3, size=(s.n_agents, s.horizon, 3))
+    phi, gamma = rollout_maps(a, b, s.horizon)
+    stacked = (s.starts @ phi.T + u.reshape(s.n_agents, -1) @ gamma.T).reshape(s.n_agents, s.horizon + 1, 6)
+    np.testing.assert_allclose(stacked, rollout(a, b, s.starts, u), rtol=0, atol=1e-9 * np.abs(s.starts).max())

@@ -31,19 +31,18 @@ PAPER = {
               "time": "2000 samples: 0.99 s vs 1.7 h (~6000x)", "data": "n/a"},
     "pro-10": {"rmse": "failed", "fuel": "\"much higher\" than GT (no number)", "time": "n/a", "data": "30k"},
 }
-HYBRID_N = {"di2d-1": 100, "di2d-10": 40, "pro-1": 100, "pro-10": 3}
+HYBRID_N = {"di2d-1": 100, "di2d-10": 40, "pro-1": 100, "pro-10": 10}
 NOTES = {
-    "pro-10": "Note: the pro-10 'ground truth' is the refiner's cold-start plan, a local optimum. Flying each deputy "
-    "on its own optimal transfer costs about a tenth of that fuel but collides; the refiner started from the "
-    "per-agent network's guess resolves the collisions and lands on a feasible plan that is far cheaper than the "
-    "cold start's (hybrid table below). So 'network fuel vs ground truth' is far below 1 here, and the RMSE against "
-    "the cold-start plans is large: they are a different, costlier solution, not the optimum. The paper's "
-    "architecture (a joint network over all ten deputies) was not trained for pro-10: 20 instances were all this "
-    "machine could solve (about a minute each), against the paper's 30k.",
+    "pro-10": "Note: the pro-10 ground truth is the refiner's cold-start plan, a local optimum of a nonconvex "
+    "problem. The network is one per-agent net shared by the ten deputies, trained on pro-1 data: it plans each "
+    "deputy's own transfer and ignores the others, so its plans collide, and the refiner started from its guess "
+    "resolves the collisions. Its RMSE against the ground truth measures how far the collision-free plan moves "
+    "each deputy from its single-agent transfer. The paper's architecture (a joint network over all ten "
+    "deputies) was not trained for pro-10: the pro-10 data here is only the test split, against the paper's 30k.",
 }
 # Families whose cold solves cost minutes: the cold side of the hybrid table is the datagen record.
 COLD_RECORDED: tuple[str, ...] = ()  # e.g. ("pro-10",) when its cold solves are too slow to repeat
-NO_ORACLE = ("pro-10",)  # its ground truth is the cold-start plan itself (see NOTES)
+NO_ORACLE: tuple[str, ...] = ()  # families whose oracle (refine from the ground truth) is skipped
 TARGETS_TEXT = {
     "rmse": "di2d-1 state RMSE <= 0.0129 (paper), aim 0.005",
     "fuel10": "di2d-10 network fuel within 10 % of ground truth",
@@ -72,6 +71,24 @@ def _timeit(fn, repeat: int) -> float:
         fn()
         ts.append(time.perf_counter() - t0)
     return float(np.median(ts))
+
+
+def _gt_hashes(family: str, models) -> list[str]:
+    """Refiner hash(es) of a family's committed test split: recorded in the split file (exported since the
+    field was added), else those of the family's own data source in its default model's card."""
+    from planner.learning.train import TEST_SPLIT_DIR
+
+    path = TEST_SPLIT_DIR / f"{family}.npz"
+    if path.exists():
+        with np.load(path) as z:
+            if "refiner_hashes" in z.files:
+                return sorted(str(h) for h in np.atleast_1d(z["refiner_hashes"]))
+    for m in models:
+        if m.family == family and m.card["role"] == "default":
+            for src in m.card["data"]["sources"]:
+                if src["family"] == family:
+                    return sorted(src.get("refiner_hashes", []))
+    return []
 
 
 def _scenarios(split: dict, k: int | None = None) -> list[Scenario]:
@@ -310,7 +327,7 @@ def build(out: str | Path = "reports/paper.md", model_dir: str | Path = "models"
       "(u = u_me + P delta, states = rollout(u); u_me the minimum-energy transfer, P the projection that keeps x(T)), "
       "loss = MSE on standardized states + MSE on standardized controls (pro-1, pro-10: + mean |u| / mean |u_gt|, "
       "`--fuel-weight 1`). pro-10 (ours) is one per-agent network shared by the ten deputies, trained on pro-1 data "
-      "only (pro-10 cold solves cost minutes each, so pro-10 data only tests it); it ignores the other agents, and "
+      "only (no pro-10 training set was generated; pro-10 data only tests it); it ignores the other agents, and "
       "the refiner resolves the collisions.\n")
 
     # ---- data ----
@@ -335,13 +352,20 @@ def build(out: str | Path = "reports/paper.md", model_dir: str | Path = "models"
               f"({s['policy']}) | {used} | {want[fam] if own else ''} | {_fmt(s['median_solve_s'] * 1e3)} ms |")
     w("")
 
-    hashes = sorted({h for m in models for src in m.card["data"]["sources"] for h in src.get("refiner_hashes", [])})
     from planner.learning.datagen import refiner_hash
 
-    w(f"Ground truth was solved by refiner version(s) {', '.join(hashes)} (sha256 prefix of planner/refiner.py); "
-      f"the hybrid tables below use the current refiner, {refiner_hash()}. The full datasets are regenerated, not "
-      "committed; sizes below 100k (di2d-10) and 30k (pro-10) are what this shared 2-core machine reached in the "
-      "session (bench/results/datagen.json: di2d-10 at ~0.2-0.3 s per cold solve projects 100k to about 3 h).\n")
+    current = refiner_hash()
+    numbers["refiner_hash"] = current
+    gt_hashes = {fam: _gt_hashes(fam, models) for fam in FAMILIES}
+    numbers["gt_refiner_hashes"] = gt_hashes
+    w("Refiner versions (sha256 prefix of planner/refiner.py) that solved each test split's ground truth: "
+      + "; ".join(f"{fam} {', '.join(h) or 'unknown'}{' (current)' if h == [current] else ''}"
+                  for fam, h in gt_hashes.items())
+      + f". The hybrid tables below use the current refiner, {current}, for every solve, cold starts included; "
+      "where a ground truth is older, compare the hybrid table's cold-start fuel with the ground-truth fuel of the "
+      "same instances (given under each table). The full datasets are regenerated, not committed; sizes below 100k "
+      "(di2d-10) and 30k (pro-10) are what this shared 2-core machine reached in the session "
+      "(bench/results/datagen.json).\n")
 
     # ---- per family ----
     ex_preds = {}
@@ -355,8 +379,10 @@ def build(out: str | Path = "reports/paper.md", model_dir: str | Path = "models"
         fnum: dict = {"n_test": len(scen), "models": {}}
         numbers["families"][fam] = fnum
         w(f"## {fam}\n")
+        gh = gt_hashes[fam]
         w(f"Test split: {len(scen)} held-out instances (`tests/data/{fam}.npz`); ground-truth fuel "
-          f"{_pm(split['fuel'])}.\n")
+          f"{_pm(split['fuel'])}, solved cold by refiner {', '.join(gh) or 'unknown'} "
+          f"({'the current one' if gh == [current] else 'an earlier version; the current one is ' + current}).\n")
         if fam in NOTES:
             w(NOTES[fam] + "\n")
         w("| model | data | pos RMSE | vel RMSE | state RMSE | network fuel | fuel / GT | p | plan feasible | "
@@ -421,7 +447,9 @@ def build(out: str | Path = "reports/paper.md", model_dir: str | Path = "models"
                   f"{r['feasible'] * 100:.0f} % | {', '.join(f'{s} {n}' for s, n in r['statuses'].items())} |")
             w(f"\nRatios (guess / cold): time {_fmt(h['time_median_s'] / c['time_median_s'])} (target <= 0.5), "
               f"fuel {_fmt(h['fuel_mean'] / c['fuel_mean'], 5)} (target <= 1.005); median guess compute "
-              f"{h['guess_ms_median']:.3f} ms."
+              f"{h['guess_ms_median']:.3f} ms. Ground-truth fuel of the same {k} instances "
+              f"{_fmt(hy['gt_fuel_mean'], 5)} (refiner {', '.join(gh)}): cold / ground truth "
+              f"{_fmt(c['fuel_mean'] / hy['gt_fuel_mean'], 4)}."
               + (f" Starting from the optimum itself gives time {_fmt(hy['oracle']['time_median_s'] / c['time_median_s'])}"
                  "x cold: the refiner's own floor, which no guess can beat." if "oracle" in hy else "") + "\n")
 

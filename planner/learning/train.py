@@ -423,7 +423,8 @@ def train(
 
 def export_test_split(family: str, data_dir: str | Path, out_path: str | Path | None = None, k: int = 200,
                       policy: str = "near", all_splits: bool = False) -> dict:
-    """Write the first k test-split instances (by seed) of a dataset, float32 + scenario JSON, to tests/data.
+    """Write the first k test-split instances (by seed) of a dataset, float32 + scenario JSON, to tests/data,
+    with the refiner hash(es) and commit(s) of the datagen run that solved them.
 
     all_splits: take every instance (for a family whose data only ever tests, e.g. pro-10)."""
     arrays, report = datagen.load(data_dir, policy=policy)
@@ -446,6 +447,9 @@ def export_test_split(family: str, data_dir: str | Path, out_path: str | Path | 
         solve_s=arrays["solve_s"][idx],
         max_rel_violation=arrays["max_rel_violation"][idx],
         policy=np.array(policy),
+        # Which refiner version(s) solved this ground truth (sha256 prefix of planner/refiner.py), and the commit.
+        refiner_hashes=np.array(report["refiner_hashes"]),
+        commits=np.array(report["commits"]),
     )
     return {"path": str(out_path), "n": int(len(idx)), "bytes": out_path.stat().st_size, "data": report}
 
