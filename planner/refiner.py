@@ -1,29 +1,37 @@
 """Sequential convex programming (SCP) for min-fuel swarm plans, each convex subproblem a QP solved by OSQP.
 
 Formulation (all in non-dimensional units, see `Scaling`):
-    minimize   sum |u| dt  +  M * (slacks)  +  (rho/2) |z - z_k|^2
+    minimize   sum |u| dt  +  M * (slacks)  +  (1/2) sum_k rho_k (z_k - zbar_k)^2
     subject to exact discrete dynamics, x(0) = start, x(T) = goal (+ terminal slack),
                |u| <= u_max (u = u+ - u-, 0 <= u+-),
                nu_ijt . (p_i(t) - p_j(t)) + s_ijt >= d     for candidate close pairs (i, j, t),
                nu_imt . (p_i(t) - c_m)   + s_imt >= d_m    for candidate agent-obstacle pairs,
-with nu the unit vector between the two centers in the current iterate z_k. A half-space is an inner
-approximation of the keep-out ball, so a subproblem solution with zero slack is feasible for the true
-problem. The slacks are exact penalties (weight M), so an infeasible linearization still yields a step.
-The proximal term (rho) is the trust region; it vanishes at a fixed point, so a converged iterate is a
-KKT point of the nonconvex problem and, without collision rows, the LP optimum.
+               |p - pbar| <= trust radius                  for positions in those rows (loop only),
+with nu the unit vector between the two centers at the linearization point zbar (taken across the
+relative motion when the centres nearly coincide). A half-space is an inner approximation of the keep-out
+ball, so a subproblem solution with zero slack is feasible for the true problem. The slacks are exact
+penalties (weight M), so an infeasible linearization still yields a step.
 
-Lifecycle (OSQP's own): the QP is set up once per problem with a fixed sparsity pattern; each SCP
-iteration only `update`s the collision-row values, their bounds and the linear cost, and OSQP reuses
-its primal and dual iterates as the warm start. The pattern is rebuilt only if a pair outside it comes
-close, which a generous candidate buffer makes rare.
+Phases:
+1. Cold start only: the straight line is first replaced by the collision-free optimum (one loose QP), a far
+   better linearization point than lines that cross each other.
+2. SCP loop at a loose OSQP tolerance: relinearize, recentre the proximal terms (positions in collision
+   rows, controls) and the trust region, solve. Converged when the slacks are below slack_tol and either
+   the largest position step is below step_tol or the relative fuel change is below fuel_tol; after
+   stall_iterations the tolerance tightens; max_iterations otherwise. Without collision rows there is no loop.
+3. Final phase at the last linearization: slacks pinned to zero (hard constraints), no trust region, a
+   lighter proximal term, tight tolerances and polishing; repeated (proximal-point steps) until a polished
+   solution stops moving or a feasible plan's fuel settles. Without collision rows its limit is the LP optimum.
 
-Stopping rules: converged when the step |z_{k+1} - z_k|_inf <= step_tol and the slacks are below
-slack_tol (both non-dimensional), or when the fuel stops changing (relative change <= fuel_tol) with
-slacks below slack_tol; max_iterations otherwise; a final solve at tight tolerance precedes finishing.
+Lifecycle (OSQP's own): the QP is set up once per problem with a fixed sparsity pattern; each iteration only
+`update`s the collision-row values, the bounds and the linear cost, and OSQP reuses its primal and dual
+iterates as the warm start. The pattern is rebuilt only if a pair outside it comes close; it then grows
+with a wider buffer so that it settles in few setups.
 
-Finishing makes the plan exactly feasible: controls are clipped to the bound, the states are re-rolled
-out with the exact dynamics, and a minimum-norm correction on the unsaturated controls lands x(T) on
-the goal. Collision rows carry a small relative margin so that these corrections cannot create overlap.
+Finishing makes each candidate plan exactly feasible: controls are clipped to the bound, a minimum-norm
+change of the unsaturated controls lands x(T) on the goal, and the states are rolled out with the exact
+dynamics. Collision rows carry a small relative margin so that these corrections cannot create overlap.
+The best finished candidate is returned: feasible with least fuel, else least violation.
 """
 
 from __future__ import annotations
@@ -73,8 +81,6 @@ class RefinerSettings:
     fuel_tol: float = 3e-3  # relative fuel change that counts as converged
     slack_tol: float = 1e-3  # largest slack tolerated in the loop (ADMM accuracy there is eps_loose)
     eps_loose: float = 1e-3  # OSQP tolerance during the SCP loop
-    eps_tight: float = 1e-3  # ... once the position step falls below switch_step
-    switch_step: float = 1e-2
     stall_iterations: int = 15  # a loop still running after this many iterations ...
     eps_stalled: float = 1e-4  # ... continues at this tolerance
     eps_final: float = 1e-5  # ... for `solve_subproblem`
@@ -529,7 +535,6 @@ class Refiner:
         status = SolverStatus.CONVERGED
         message = ""
         fuel_prev = np.inf
-        eps = cfg.eps_loose
         # Without collision rows the problem is convex: the final solve alone is exact.
         for it in range(1, cfg.max_iterations + 1 if (self._k_rows or cfg.convex_loop) else 1):
             if cfg.time_limit_s is not None and time.perf_counter() - t_start > cfg.time_limit_s:
@@ -566,11 +571,9 @@ class Refiner:
                 break
             else:
                 self._relinearize(z)
-            target = cfg.eps_stalled if it >= cfg.stall_iterations else (
-                cfg.eps_tight if step <= cfg.switch_step else eps)
-            if target < eps:
-                eps = target  # a tighter tolerance stops ADMM jitter that keeps the loop from settling
-                self._qp.update_settings(eps_abs=eps, eps_rel=eps)
+            if it == cfg.stall_iterations:
+                # ADMM jitter at the loose tolerance keeps this loop from settling: tighten it.
+                self._qp.update_settings(eps_abs=cfg.eps_stalled, eps_rel=cfg.eps_stalled)
         else:
             if self._k_rows:
                 status = SolverStatus.MAX_ITERATIONS

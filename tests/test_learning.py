@@ -143,10 +143,9 @@ def test_guess_shapes_boundaries_and_controls(models, family):
         assert g.metrics.fuel == pytest.approx(np.abs(g.controls).sum() * sc.dt)
         assert np.isfinite(g.latency_ms) and g.latency_ms < 50
         if family == "pro-10":
-            # Trained on pro-1 only; the cold-start plans of the split are a different (costlier) local
-            # optimum, so closeness to them is not the measure. It must still be cheap: far below them.
+            # Trained on pro-1 only, it plans each deputy's own transfer and ignores collisions: cheaper than
+            # the collision-free ground truth, which it must still approach (checked below).
             assert g.metrics.fuel < split["fuel"][j]
-            continue
         # The guess is far closer to the optimum than the straight line.
         lin, _ = interpolation(sc)
         err_g = np.abs(g.states - split["states"][j]).mean()
