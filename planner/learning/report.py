@@ -142,7 +142,7 @@ def baseline_eval(split: dict, sig: dict) -> dict:
 
 def hybrid_eval(model, scenarios: list[Scenario], gt_fuel: np.ndarray, recorded: dict | None = None,
                 oracle: dict | None = None) -> dict:
-    """Refine from the network guess vs from the straight line. recorded: take the cold-start side from the
+    """Refine from the network guess vs from the cold start. recorded: take the cold-start side from the
     test split's datagen records (same refiner run, same instances) instead of solving again. oracle: also
     refine from the ground-truth plan itself (the best any guess could do)."""
     from planner.guess import guess
@@ -433,7 +433,7 @@ def build(out: str | Path = "reports/paper.md", model_dir: str | Path = "models"
             w(f"Speed-up of the network ({default[0].name}, one sample) over the cold-start refiner's median time "
               f"({_fmt(c['time_median_s'] * 1e3)} ms on this machine): **{speed:,.0f}x**.\n")
             w(f"Hybrid, first {k} test instances, refine from the network guess (`{default[0].name}`) vs cold start "
-              "(straight line):\n")
+              "(straight line, then the collision-free optimum when there is anything to avoid):\n")
             if rec is not None:
                 w("(Cold start: the datagen record of the same instances, solved by the same refiner code under "
                   "this machine's load at datagen time; not re-solved here because each cold solve takes minutes.)\n")
