@@ -13,26 +13,13 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from cases import heavy, small
 
 from planner.families import sample
-from planner.scenario import load_scenario
 
 pytestmark = pytest.mark.e2e
 ROOT = Path(__file__).resolve().parents[1]
 TERMINAL = {"succeeded", "failed", "cancelled"}
-
-
-def small(seed: int) -> dict:
-    return sample("di2d-1", seed).model_dump(mode="json")
-
-
-def heavy() -> dict:
-    """24 agents swapping through the centre: many seconds of refinement, whatever the refiner's tuning."""
-    n = 24
-    ang = 2 * np.pi * np.arange(n) / n
-    agents = [{"start": [np.cos(a), np.sin(a), 0, 0], "goal": [-np.cos(a), -np.sin(a), 0, 0]} for a in ang]
-    return load_scenario({"horizon": 60, "dt": 0.5, "u_max": 0.5, "agent_radius": 0.05, "clearance": 0.05,
-                          "agents": agents}).model_dump(mode="json")
 
 
 def free_port() -> int:
