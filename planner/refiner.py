@@ -45,7 +45,7 @@ import osqp
 import scipy.sparse as sp
 
 from planner.dynamics import control_to_final, discrete, rollout_maps
-from planner.guess import interpolation
+from planner.guess import controls_from_states, interpolation
 from planner.metrics import Metrics, evaluate, state_scale
 from planner.scenario import Scenario
 
@@ -68,7 +68,6 @@ class RefinerSettings:
     prox_min: float = 1e-3  # small proximal weight on every variable, for a strongly convex QP
     penalty: float = 1e2  # M: exact-penalty weight on slacks
     prox_control: float = 0.05  # proximal weight on controls (non-dimensional w)
-    convex_loop: bool = False
     prox_final: float = 1e-3  # proximal weight in the final phase (states and slacks)
     prox_final_control: float = 1.0  # ... on the controls, after an SCP loop (the centre is near-optimal)
     prox_convex_control: float = 0.05  # ... on the controls without collision rows (the centre is the cold start)
@@ -396,17 +395,11 @@ class Refiner:
         order = a_csc.data.astype(np.int64) - 1  # CSC position -> entry id
         position = np.empty_like(order)
         position[order] = np.arange(order.size)  # entry id -> CSC position
-        self._entry_vals = np.concatenate(vals + [])
         self._coll_pos = position[self._core[0].size : self._core[0].size + n_coll_entries]
-        self._coll_r, self._coll_c = coll_r, coll_c
-        self._a_csc = a_csc
-        self._order = order
         self._k_rows = k_rows
-        self._n_var = n_var
-        self._n_rows = n_rows
 
         coll_vals, coll_lo = self._collision_values(z)
-        data = self._entry_vals.copy()
+        data = np.concatenate(vals)
         data[self._core[0].size : self._core[0].size + n_coll_entries] = coll_vals
         a_csc.data = data[order]
         self._hi = np.concatenate([self._core_hi, np.full(2 * k_rows, np.inf)])
@@ -507,8 +500,6 @@ class Refiner:
         if states is None:
             states, controls = interpolation(self.scenario)
         elif controls is None:
-            from planner.guess import controls_from_states
-
             controls = controls_from_states(self.scenario, states)
         z = self._to_z(np.asarray(states, float), np.asarray(controls, float))
         self._setups = 0
@@ -524,11 +515,7 @@ class Refiner:
             osqp_total += res.info.iter
             if res.x is not None and np.all(np.isfinite(res.x)):
                 z = res.x[: self.lay.n_core]
-        pairs, obs = self._close_pairs(z, 1 + cfg.candidate_buffer)
-        self._pairs = np.array(sorted(pairs), dtype=int).reshape(-1, 3)
-        self._obs = np.array(sorted(obs), dtype=int).reshape(-1, 3)
-        z = np.concatenate([z, np.zeros(len(self._pairs) + len(self._obs))])
-        self._setup(z, None)
+        z = self._start_pattern(z)
         t_setup = time.perf_counter() - t_start
 
         history: list[IterationRecord] = []
@@ -536,7 +523,7 @@ class Refiner:
         message = ""
         fuel_prev = np.inf
         # Without collision rows the problem is convex: the final solve alone is exact.
-        for it in range(1, cfg.max_iterations + 1 if (self._k_rows or cfg.convex_loop) else 1):
+        for it in range(1, cfg.max_iterations + 1 if self._k_rows else 1):
             if cfg.time_limit_s is not None and time.perf_counter() - t_start > cfg.time_limit_s:
                 status, message = SolverStatus.TIME_LIMIT, f"stopped after {cfg.time_limit_s} s"
                 break
@@ -547,8 +534,6 @@ class Refiner:
                 break
             z_new = res.x
             step = float(np.abs(self._positions(z_new) - self._positions(z)).max())
-            if not self._k_rows:
-                step = float(np.abs(z_new[self._w_cols] - z[self._w_cols]).max())
             fuel = self._fuel(z_new)
             slack = self._max_slack(z_new)
             history.append(IterationRecord(it, fuel, slack, step, res.info.iter, res.info.status))
@@ -653,11 +638,7 @@ class Refiner:
         self._setups = 0
         self._margin = self.settings.collision_margin
         z = self._to_z(np.asarray(states, float), np.asarray(controls, float))
-        pairs, obs = self._close_pairs(z, 1 + self.settings.candidate_buffer)
-        self._pairs = np.array(sorted(pairs), dtype=int).reshape(-1, 3)
-        self._obs = np.array(sorted(obs), dtype=int).reshape(-1, 3)
-        z = np.concatenate([z, np.zeros(len(self._pairs) + len(self._obs))])
-        self._setup(z, None)
+        z = self._start_pattern(z)
         self._relinearize(z, final=True, first=True)
         for eps in (self.settings.eps_final, 1e-7, 1e-9):  # tighten until polishing succeeds
             self._qp.update_settings(eps_abs=eps, eps_rel=eps, polishing=True, max_iter=20000)
@@ -710,6 +691,16 @@ class Refiner:
             kwargs["Ax"] = coll_vals
             kwargs["Ax_idx"] = self._coll_pos.astype(np.int64)
         self._qp.update(**kwargs)
+
+    def _start_pattern(self, z: np.ndarray) -> np.ndarray:
+        """Candidate rows for the pairs close in iterate z (core variables only); set OSQP up; returns z
+        extended by the rows' slacks (zero)."""
+        pairs, obs = self._close_pairs(z, 1 + self.settings.candidate_buffer)
+        self._pairs = np.array(sorted(pairs), dtype=int).reshape(-1, 3)
+        self._obs = np.array(sorted(obs), dtype=int).reshape(-1, 3)
+        z = np.concatenate([z, np.zeros(len(self._pairs) + len(self._obs))])
+        self._setup(z, None)
+        return z
 
     def _grow_pattern(self, z: np.ndarray, new_pairs: set, new_obs: set) -> np.ndarray:
         """Add candidate rows and set the QP up again, keeping the iterate (new slacks start at zero)."""
