@@ -138,7 +138,7 @@ def cvxpy_scp(
     for iterations in range(1, max_iterations + 1):  # noqa: B007 (the count is reported)
         pairs, obs = close_pairs(scenario, states, 1 + buffer)
         fuel, new_states, new_controls, status = cvxpy_subproblem(
-            scenario, states, pairs, obs, prox / length**2 * _fuel_unit(scenario), solver=solver, margin=1e-4
+            scenario, states, pairs, obs, prox / length**2 * scenario.u_max * scenario.dt, solver=solver, margin=1e-4
         )
         if new_states is None:
             break
@@ -150,10 +150,6 @@ def cvxpy_scp(
     return BaselineResult(
         states, controls, m.fuel, iterations, time.perf_counter() - t0, m.feasible, m.relative_violations.max()
     )
-
-
-def _fuel_unit(scenario: Scenario) -> float:
-    return scenario.u_max * scenario.dt
 
 
 
