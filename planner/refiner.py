@@ -19,9 +19,10 @@ Phases:
    rows, controls) and the trust region, solve. Converged when the slacks are below slack_tol and either
    the largest position step is below step_tol or the relative fuel change is below fuel_tol; after
    stall_iterations the tolerance tightens; max_iterations otherwise. Without collision rows there is no loop.
-3. Final phase at the last linearization: slacks pinned to zero (hard constraints), no trust region, a
-   lighter proximal term, tight tolerances and polishing; repeated (proximal-point steps) until a polished
-   solution stops moving or a feasible plan's fuel settles. Without collision rows its limit is the LP optimum.
+3. Final phase: slacks pinned to zero (hard constraints), no trust region, a lighter proximal term, a tighter
+   tolerance and polishing; each solve is relinearized at the one before (proximal-point steps), until a
+   polished solution stops moving or a feasible plan's fuel settles. Without collision rows its limit is the
+   LP optimum, reached at 1e-5; with them, many cheap steps at 1e-4 reach the local optimum sooner.
 
 Lifecycle (OSQP's own): the QP is set up once per problem with a fixed sparsity pattern; each iteration only
 `update`s the collision-row values, the bounds and the linear cost, and OSQP reuses its primal and dual
@@ -31,6 +32,10 @@ with a wider buffer so that it settles in few setups.
 Finishing makes each candidate plan exactly feasible: controls are clipped to the bound, a minimum-norm
 change of the unsaturated controls lands x(T) on the goal, and the states are rolled out with the exact
 dynamics. Collision rows carry a small relative margin so that these corrections cannot create overlap.
+Final-phase iterates also yield vertex candidates: saturated controls at the bound, the terminal condition
+solved exactly on a small subset of the largest other controls (`_vertex`). ADMM leaves a tail of tiny burns
+and OSQP's polishing often fails on these degenerate LPs; the vertex removes the tail. Without collision rows
+a vertex whose primer vector meets the LP optimality conditions ends the final phase: it is the LP optimum.
 The best finished candidate is returned: feasible with least fuel, else least violation.
 """
 
@@ -39,6 +44,7 @@ from __future__ import annotations
 import time
 from dataclasses import asdict, dataclass, field
 from enum import StrEnum
+from itertools import combinations
 
 import numpy as np
 import osqp
@@ -71,7 +77,11 @@ class RefinerSettings:
     prox_final: float = 1e-3  # proximal weight in the final phase (states and slacks)
     prox_final_control: float = 1.0  # ... on the controls, after an SCP loop (the centre is near-optimal)
     prox_convex_control: float = 0.05  # ... on the controls without collision rows (the centre is the cold start)
-    final_eps: tuple[float, ...] = (1e-4,) + (1e-5,) * 9  # OSQP tolerances of the final proximal solves
+    # OSQP tolerances of the final proximal solves. With collision rows the limit is a local optimum and many
+    # cheap inexact steps beat few exact ones (pro-10: a third of the ADMM iterations for +0.1-0.3 % fuel);
+    # without them it is the LP optimum, which needs the tight tolerance.
+    final_eps: tuple[float, ...] = (1e-4,) * 20
+    convex_final_eps: tuple[float, ...] = (1e-4,) + (1e-5,) * 9
     final_step_tol: float = 1e-7  # a polished final solve that moves the controls less than this ends the phase
     final_fuel_tol: float = 1e-4  # with collision rows: relative fuel change between final solves that ends the phase
     convex_fuel_tol: float = 1e-6  # ... and without collision rows
@@ -84,6 +94,8 @@ class RefinerSettings:
     eps_stalled: float = 1e-4  # ... continues at this tolerance
     eps_final: float = 1e-5  # ... for `solve_subproblem`
     infeasible_slack: float = 1e-5  # a final slack above this means no feasible plan was found
+    vertex_tol: float = 1e-6  # finishing: controls within this (relative to u_max) of 0 or the bound are at it
+    vertex_support: int = 12  # ... and vertices on the this many largest other controls are tried
     collision_margin: float = 1e-3  # relative margin added to required distances
     convex_init: bool = True  # cold starts begin from the collision-free optimum of the straight line
     trust_radius: float = 1.0  # loop trust region, in units of the smallest required distance
@@ -410,7 +422,7 @@ class Refiner:
         rho[self._w_cols] = self.settings.prox_control
         pos_cols = coll_c[coll_c < lay.n_core]
         rho[pos_cols] = self.settings.prox_weight
-        self._rho = rho
+        self._rho = self._rho_now = rho
         p = sp.diags(rho, format="csc")
         self._q_lin = np.concatenate([self._q_core, np.full(k_rows, self.settings.penalty)])
         self._qp = osqp.OSQP()
@@ -564,14 +576,15 @@ class Refiner:
                 status = SolverStatus.MAX_ITERATIONS
 
         if status != SolverStatus.ERROR:
-            # Final phase at the last linearization: a few proximal-point solves with a light proximal term
-            # on the controls, tight tolerance and polishing, until a polished solution stops moving. A
+            # Final phase: proximal-point solves with a light proximal term on the controls, a tighter
+            # tolerance and polishing, until a polished solution stops moving. A
             # polished solution is exact for its QP; its fixed point is the optimum of the convex problem
             # (the LP optimum when there are no collision rows).
-            candidates = [self._candidate(z)]
-            for k, eps in enumerate(cfg.final_eps):
+            candidates, extra = [self._candidate(z)], []  # extra: vertex plans, which never steer the stopping rules
+            final_eps = cfg.final_eps if self._k_rows else cfg.convex_final_eps
+            for k, eps in enumerate(final_eps):
                 self._qp.update_settings(eps_abs=eps, eps_rel=eps, polishing=True)
-                self._relinearize(z, final=True, first=k == 0)
+                self._relinearize(z, final=True, rho=self._final_rho() if k == 0 else None)
                 res = self._qp.solve(raise_error=False)
                 osqp_total += res.info.iter
                 if res.x is None or not np.all(np.isfinite(res.x)):
@@ -583,6 +596,12 @@ class Refiner:
                                     f"{res.info.status} (final, polish {res.info.status_polish})")
                 )
                 candidates.append(self._candidate(z))
+                if not self._k_rows:
+                    vertex, certified = self._vertex(z)
+                    if vertex is not None:
+                        extra.append((*vertex, evaluate(self.scenario, *vertex)))
+                        if certified and extra[-1][2].feasible:
+                            break  # the LP optimum, certified by its multipliers
                 if res.info.status_polish == 1 and (
                     step <= cfg.final_step_tol * self.scaling.w_max or (self._k_rows and cfg.accept_polished)
                 ):
@@ -591,12 +610,17 @@ class Refiner:
                 fuel_tol = cfg.final_fuel_tol if self._k_rows else cfg.convex_fuel_tol
                 if prev.feasible and last.feasible and abs(prev.fuel - last.fuel) <= fuel_tol * last.fuel:
                     break  # a feasible plan whose fuel has stopped moving is final
+            if self._k_rows:
+                vertex, _ = self._vertex(z)
+                if vertex is not None:
+                    extra.append((*vertex, evaluate(self.scenario, *vertex)))
+            candidates += extra
             if self._k_rows and not any(c[2].feasible for c in candidates):
                 # ADMM residuals exceeded the margin: one more solve about the best candidate, wider margin.
                 best = min(candidates, key=lambda c: c[2].relative_violations.max())
                 zb = np.concatenate([self._to_z(best[0], best[1]), np.zeros(self._k_rows)])
                 self._margin = 10 * cfg.collision_margin
-                self._qp.update_settings(eps_abs=cfg.final_eps[-1], eps_rel=cfg.final_eps[-1], polishing=True)
+                self._qp.update_settings(eps_abs=cfg.eps_final, eps_rel=cfg.eps_final, polishing=True)
                 self._relinearize(zb, final=True)
                 res = self._qp.solve(raise_error=False)
                 osqp_total += res.info.iter
@@ -639,7 +663,7 @@ class Refiner:
         self._margin = self.settings.collision_margin
         z = self._to_z(np.asarray(states, float), np.asarray(controls, float))
         z = self._start_pattern(z)
-        self._relinearize(z, final=True, first=True)
+        self._relinearize(z, final=True, rho=self._final_rho())
         for eps in (self.settings.eps_final, 1e-7, 1e-9):  # tighten until polishing succeeds
             self._qp.update_settings(eps_abs=eps, eps_rel=eps, polishing=True, max_iter=20000)
             res = self._qp.solve(raise_error=False)
@@ -674,16 +698,15 @@ class Refiner:
         states, controls = self._finish(z)
         return states, controls, evaluate(self.scenario, states, controls)
 
-    def _relinearize(self, z: np.ndarray, final: bool = False, first: bool = False) -> None:
-        """Re-linearize the collision rows at z and recentre the proximal term (the light one when final)."""
+    def _relinearize(self, z: np.ndarray, final: bool = False, rho: np.ndarray | None = None) -> None:
+        """Re-linearize the collision rows at z and recentre the proximal term; rho: new proximal weights
+        (the diagonal of P) from now on, else the current ones."""
         coll_vals, coll_lo = self._collision_values(z)
         lo, hi = self._bounds(z, coll_lo, final)
-        rho = self._rho
-        if final:
-            rho = np.full_like(self._rho, self.settings.prox_final)
-            rho[self._w_cols] = self.settings.prox_final_control if self._k_rows else self.settings.prox_convex_control
-        if first:
+        if rho is not None:
             self._qp.update(Px=rho)
+            self._rho_now = rho
+        rho = self._rho_now
         # l and u travel together: OSQP validates l <= u in its scaled units, where an equality row
         # updated on one side only can fail by rounding (and then the whole update is dropped).
         kwargs = {"q": self._q_lin - rho * z, "l": lo, "u": hi}
@@ -691,6 +714,14 @@ class Refiner:
             kwargs["Ax"] = coll_vals
             kwargs["Ax_idx"] = self._coll_pos.astype(np.int64)
         self._qp.update(**kwargs)
+
+    def _final_rho(self) -> np.ndarray:
+        """Proximal weights of the final phase: light on states and slacks, prox_final_control (after a loop) or
+        prox_convex_control (no collision rows) on the controls."""
+        cfg = self.settings
+        rho = np.full_like(self._rho, cfg.prox_final)
+        rho[self._w_cols] = cfg.prox_final_control if self._k_rows else cfg.prox_convex_control
+        return rho
 
     def _start_pattern(self, z: np.ndarray) -> np.ndarray:
         """Candidate rows for the pairs close in iterate z (core variables only); set OSQP up; returns z
@@ -736,8 +767,76 @@ class Refiner:
                 delta, *_ = np.linalg.lstsq(g[:, free] / scale[:, None], err[i] / scale, rcond=None)
                 u[i, free] += delta
                 u[i] = np.clip(u[i], -s.u_max, s.u_max)
+        return self._rollout(u)
+
+    def _rollout(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Plan (states, controls) of the controls u (N, T*nu), rolled out exactly from the starts."""
+        s = self.scenario
         states = (s.starts @ self._phi.T + u @ self._gamma.T).reshape(s.n_agents, s.horizon + 1, s.nx)
         return states, u.reshape(s.n_agents, s.horizon, s.nu)
+
+    def _vertex(self, z: np.ndarray) -> tuple[tuple[np.ndarray, np.ndarray] | None, bool]:
+        """Each agent's controls moved to the best vertex near the QP iterate: saturated controls stay at the
+        bound, and on every subset of the vertex_support largest others as large as the rank of the terminal
+        condition x(T) = goal, that condition is solved exactly, keeping the admissible solution with least fuel. When those
+        controls contain the optimal support, this is the exact LP vertex that OSQP's polishing often misses
+        on these degenerate problems (ADMM leaves a tail of tiny burns).
+
+        Returns (plan or None when nothing changed, certified). certified: for every agent, multipliers lam of
+        its terminal condition satisfy the LP's optimality conditions (the primer vector g_k . lam is
+        sign(u_k) on the burns, at most 1 in size where u_k = 0, at least 1 with u's sign where it is
+        saturated), so that without collision rows the plan is the LP optimum."""
+        s, cfg = self.scenario, self.settings
+        _, controls = self._from_z(z)
+        u = np.clip(controls, -s.u_max, s.u_max).reshape(s.n_agents, -1)  # (N, T*nu)
+        g = self._g / self.scaling.state[:, None]  # (nx, T*nu)
+        rhs = (s.goals - s.starts @ self._a_t.T) / self.scaling.state  # (N, nx)
+        tol = cfg.vertex_tol * s.u_max
+        changed, certified = False, True
+        for i in range(s.n_agents):
+            sat = np.abs(u[i]) >= s.u_max - tol
+            size = np.where(sat, 0.0, np.abs(u[i]))
+            support = np.argsort(-size)[: cfg.vertex_support]
+            support = np.sort(support[size[support] > tol])
+            if support.size == 0:
+                certified = False
+                continue
+            u_sat = np.where(sat, np.sign(u[i]) * s.u_max, 0.0)
+            rest = rhs[i] - g @ u_sat
+            # A vertex has as many nonzero free controls as the terminal equations have rank (below nx for an
+            # in-plane CWH transfer, whose out-of-plane rows are zero).
+            rank = np.linalg.matrix_rank(g[:, support])
+            subsets = np.array(list(combinations(support, rank)))  # (C, rank)
+            m = g[:, subsets].transpose(1, 0, 2)  # (C, nx, k)
+            sol = np.einsum("ckn,n->ck", np.linalg.pinv(m), rest)
+            exact = np.abs(np.einsum("cnk,ck->cn", m, sol) - rest).max(axis=1) <= 1e-12 * max(1.0, np.abs(rest).max())
+            ok = exact & (np.abs(sol).max(axis=1) <= s.u_max)
+            if not ok.any():
+                certified = False
+                continue
+            best = np.flatnonzero(ok)[np.argmin(np.abs(sol[ok]).sum(axis=1))]
+            u[i] = u_sat
+            u[i, subsets[best]] = sol[best]
+            changed = True
+            certified = certified and self._primer_optimal(g, u[i], s.u_max, tol)
+        return (self._rollout(u) if changed else None), certified
+
+    @staticmethod
+    def _primer_optimal(g: np.ndarray, u: np.ndarray, u_max: float, tol: float) -> bool:
+        """Whether controls u (T*nu,) minimize sum |u| among controls with the same g u and |u| <= u_max
+        (g: (nx, T*nu)), by the primer-vector conditions with multipliers fitted on the unsaturated burns."""
+        sat = np.abs(u) >= u_max - tol
+        burn = (np.abs(u) > tol) & ~sat
+        if not burn.any():
+            return False
+        lam, *_ = np.linalg.lstsq(g[:, burn].T, np.sign(u[burn]), rcond=None)
+        primer = g.T @ lam
+        coast = ~burn & ~sat
+        return bool(
+            np.abs(primer[burn] - np.sign(u[burn])).max() <= 1e-7
+            and np.all(np.abs(primer[coast]) <= 1 + 1e-9)
+            and np.all(primer[sat] * np.sign(u[sat]) >= 1 - 1e-9)
+        )
 
 
 def refine(

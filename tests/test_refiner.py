@@ -35,14 +35,28 @@ def test_convex_double_integrator_reaches_lp_optimum(goal):
     assert r.metrics.fuel == pytest.approx(lp_fuel, rel=1e-4)
 
 
-def test_convex_cwh_transfer_reaches_lp_optimum():
-    s = sample("pro-1", 3)
+@pytest.mark.parametrize("seed", [3, 4, 15, 36])  # 4, 15 and 36 missed 1e-4 before the vertex finish
+def test_convex_cwh_transfer_reaches_lp_optimum(seed):
+    s = sample("pro-1", seed)
     lp_fuel, _ = lp_optimum(s)
     r = refine(s)
-    assert r.metrics.feasible
-    # Measured shortfall: OSQP polishing often fails on this degenerate LP; the gap is up to ~0.3% (README)
-    assert r.metrics.fuel == pytest.approx(lp_fuel, rel=1e-2)
-    assert r.metrics.fuel >= lp_fuel * (1 - 1e-6)  # never below the true optimum
+    assert r.status == SolverStatus.CONVERGED and r.metrics.feasible
+    assert r.metrics.fuel == pytest.approx(lp_fuel, rel=1e-4)
+    assert r.metrics.fuel >= lp_fuel * (1 - 1e-9)  # never below the true optimum
+
+
+def test_vertex_certificate_accepts_the_lp_optimum_and_rejects_a_costlier_plan():
+    # Move 1 m from rest to rest: the HiGHS optimum burns, coasts and brakes. g maps controls to x(T).
+    s = single_agent([1, 0, 0, 0])
+    r = Refiner(s)
+    g = r._g / r.scaling.state[:, None]
+    u_opt = np.asarray(lp_optimum(s)[1], float).reshape(-1)
+    assert Refiner._primer_optimal(g, u_opt, s.u_max, 1e-9 * s.u_max)
+    # Same x(T), more fuel: halfway to the minimum-norm plan, which spreads the burns over every step.
+    u_bad = 0.5 * u_opt + 0.5 * np.linalg.pinv(g) @ (g @ u_opt)
+    assert np.allclose(g @ u_bad, g @ u_opt)
+    assert np.abs(u_bad).sum() > np.abs(u_opt).sum() * (1 + 1e-6)
+    assert not Refiner._primer_optimal(g, u_bad, s.u_max, 1e-9 * s.u_max)
 
 
 def test_osqp_subproblem_matches_cvxpy_clarabel():
