@@ -425,7 +425,7 @@ class Refiner:
         self._rho = self._rho_now = rho
         p = sp.diags(rho, format="csc")
         self._q_lin = np.concatenate([self._q_core, np.full(k_rows, self.settings.penalty)])
-        self._qp = osqp.OSQP()
+        self._qp = osqp.OSQP(algebra="builtin")  # named: the default probes (and fails to import) CUDA and MKL
         self._qp.setup(
             p,
             self._q_lin - rho * z,
@@ -807,8 +807,8 @@ class Refiner:
             # in-plane CWH transfer, whose out-of-plane rows are zero).
             rank = np.linalg.matrix_rank(g[:, support])
             subsets = np.array(list(combinations(support, rank)))  # (C, rank)
-            m = g[:, subsets].transpose(1, 0, 2)  # (C, nx, k)
-            sol = np.einsum("ckn,n->ck", np.linalg.pinv(m), rest)
+            m = g[:, subsets].transpose(1, 0, 2)  # (C, nx, rank)
+            sol = np.einsum("ckn,n->ck", np.linalg.pinv(m), rest)  # (C, rank)
             exact = np.abs(np.einsum("cnk,ck->cn", m, sol) - rest).max(axis=1) <= 1e-12 * max(1.0, np.abs(rest).max())
             ok = exact & (np.abs(sol).max(axis=1) <= s.u_max)
             if not ok.any():
