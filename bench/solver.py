@@ -1,7 +1,10 @@
-"""Solver benchmark: our OSQP SCP against a straightforward cvxpy SCP (cvxpy + OSQP defaults) on the same
-seeded instances, cold start. Writes bench/results/solver.json and prints a table.
+"""Solver benchmark: our OSQP SCP against a straightforward cvxpy SCP on the same seeded instances, cold
+start. The baseline runs with each of --baseline-solvers: OSQP (cvxpy's interface at its defaults: 1e-5
+absolute tolerances, polishing) and CLARABEL (an interior-point method that solves these LPs accurately).
+Writes bench/results/solver.json and prints a table.
 
     python bench/solver.py [--n 50] [--baseline-n 10] [--families di2d-1,di2d-10,pro-1,pro-10]
+                           [--baseline-solvers OSQP,CLARABEL]
 """
 
 from __future__ import annotations
@@ -26,8 +29,9 @@ def stats(values) -> dict:
     return {"median": float(np.median(v)), "p90": float(np.percentile(v, 90))}
 
 
-def run_family(family: str, n: int, baseline_n: int, seed0: int, check_n: int = 0) -> dict:
-    ours, base = [], []
+def run_family(family: str, n: int, baseline_n: int, seed0: int, check_n: int = 0,
+               solvers: tuple[str, ...] = ("OSQP",)) -> dict:
+    ours, base = [], {solver: [] for solver in solvers}
     for k in range(max(n, check_n)):
         s = sample(family, seed0 + k)
         r = refine(s)
@@ -44,15 +48,14 @@ def run_family(family: str, n: int, baseline_n: int, seed0: int, check_n: int = 
         )
         if k >= n:
             continue  # beyond n: feasibility check only, kept out of the timing statistics
-        if k < baseline_n:
-            b = cvxpy_scp(s)
-            base.append(
+        for solver in solvers if k < baseline_n else ():
+            b = cvxpy_scp(s, solver=solver)
+            base[solver].append(
                 {"seed": seed0 + k, "wall_s": b.wall_s, "iterations": b.iterations, "fuel": b.fuel,
                  "feasible": b.feasible, "max_rel_violation": b.max_relative_violation}
             )
     checked = ours
     ours = ours[:n]
-    paired = ours[: len(base)]
     result = {
         "instances": n,
         "converged_and_feasible": sum(o["ok"] for o in ours),
@@ -60,14 +63,18 @@ def run_family(family: str, n: int, baseline_n: int, seed0: int, check_n: int = 
         "ours": {key: stats([o[key] for o in ours]) for key in ("wall_s", "iterations", "osqp_iterations", "fuel",
                                                                   "max_rel_violation")},
     }
-    if base:
-        result["baseline"] = {
-            "instances": len(base),
-            "feasible": sum(b["feasible"] for b in base),
-            **{key: stats([b[key] for b in base]) for key in ("wall_s", "iterations", "fuel", "max_rel_violation")},
+    result["baselines"] = {}
+    for solver, rows in base.items():
+        if not rows:
+            continue
+        paired = ours[: len(rows)]
+        result["baselines"][solver] = {
+            "instances": len(rows),
+            "feasible": sum(b["feasible"] for b in rows),
+            **{key: stats([b[key] for b in rows]) for key in ("wall_s", "iterations", "fuel", "max_rel_violation")},
+            "speedup_median": float(np.median([b["wall_s"] for b in rows]) / np.median([o["wall_s"] for o in paired])),
+            "fuel_ratio_mean": float(np.mean([o["fuel"] / b["fuel"] for o, b in zip(paired, rows, strict=True)])),
         }
-        result["speedup_median"] = float(np.median([b["wall_s"] for b in base]) / np.median([o["wall_s"] for o in paired]))
-        result["fuel_ratio_mean"] = float(np.mean([o["fuel"] / b["fuel"] for o, b in zip(paired, base, strict=True)]))
     return result
 
 
@@ -79,6 +86,7 @@ def main() -> None:
     p.add_argument("--check-n", type=int, default=0, help="instances (from the same seeds) checked for feasibility only")
     p.add_argument("--seed", type=int, default=10_000)
     p.add_argument("--out", default="bench/results/solver.json")
+    p.add_argument("--baseline-solvers", default="OSQP,CLARABEL", help="cvxpy solvers of the baseline SCP")
     args = p.parse_args()
     out = {
         "machine": f"{cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
@@ -86,19 +94,20 @@ def main() -> None:
         "date": time.strftime("%Y-%m-%d %H:%M"),
         "families": {},
     }
-    print(f"{'family':8} {'ok':>7} {'med ms':>8} {'p90 ms':>8} {'SCP it':>6} {'OSQP it':>7} {'fuel':>9} "
-          f"{'base ms':>8} {'speedup':>7} {'fuel/base':>9}")
+    solvers = tuple(args.baseline_solvers.split(",")) if args.baseline_solvers else ()
+    print(f"{'family':8} {'ok':>7} {'med ms':>8} {'p90 ms':>8} {'SCP it':>6} {'OSQP it':>7} {'fuel':>9}"
+          + "".join(f" | {solver:>8} ms  feas  speedup  fuel/base" for solver in solvers))
     for family in args.families.split(","):
-        r = run_family(family, args.n, min(args.baseline_n, args.n), args.seed, args.check_n)
+        r = run_family(family, args.n, min(args.baseline_n, args.n), args.seed, args.check_n, solvers)
         out["families"][family] = r
-        o, b, check = r["ours"], r.get("baseline"), r["feasibility_check"]
-        print(
-            f"{family:8} {check['converged_and_feasible']:3d}/{check['instances']:<3d} {o['wall_s']['median'] * 1e3:8.1f} "
-            f"{o['wall_s']['p90'] * 1e3:8.1f} {o['iterations']['median']:6.1f} {o['osqp_iterations']['median']:7.0f} "
-            f"{o['fuel']['median']:9.5g} "
-            + (f"{b['wall_s']['median'] * 1e3:8.1f} {r['speedup_median']:7.2f} {r['fuel_ratio_mean']:9.4f}" if b else ""),
-            flush=True,
-        )
+        o, check = r["ours"], r["feasibility_check"]
+        line = (f"{family:8} {check['converged_and_feasible']:3d}/{check['instances']:<3d} {o['wall_s']['median'] * 1e3:8.1f} "
+                f"{o['wall_s']['p90'] * 1e3:8.1f} {o['iterations']['median']:6.1f} {o['osqp_iterations']['median']:7.0f} "
+                f"{o['fuel']['median']:9.5g}")
+        for b in r["baselines"].values():
+            line += (f" | {b['wall_s']['median'] * 1e3:11.1f} {b['feasible']:2d}/{b['instances']:<2d} "
+                     f"{b['speedup_median']:7.2f} {b['fuel_ratio_mean']:10.4f}")
+        print(line, flush=True)
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(out, indent=2))
 
