@@ -44,6 +44,8 @@ def run_family(family: str, n: int, baseline_n: int, seed0: int, check_n: int = 
                 "fuel": r.metrics.fuel,
                 "max_rel_violation": r.metrics.relative_violations.max(),
                 "ok": r.status == SolverStatus.CONVERGED and r.metrics.feasible,
+                "status": r.status.value,
+                "feasible": r.metrics.feasible,
             }
         )
         if k >= n:
@@ -59,7 +61,13 @@ def run_family(family: str, n: int, baseline_n: int, seed0: int, check_n: int = 
     result = {
         "instances": n,
         "converged_and_feasible": sum(o["ok"] for o in ours),
-        "feasibility_check": {"instances": len(checked), "converged_and_feasible": sum(o["ok"] for o in checked)},
+        "feasibility_check": {
+            "instances": len(checked),
+            "converged_and_feasible": sum(o["ok"] for o in checked),
+            "feasible": sum(o["feasible"] for o in checked),
+            "statuses": {st: sum(o["status"] == st for o in checked) for st in sorted({o["status"] for o in checked})},
+            "not_ok_seeds": [o["seed"] for o in checked if not o["ok"]],
+        },
         "ours": {key: stats([o[key] for o in ours]) for key in ("wall_s", "iterations", "osqp_iterations", "fuel",
                                                                   "max_rel_violation")},
     }

@@ -554,19 +554,10 @@ class Refiner:
                 step <= cfg.step_tol or abs(fuel - fuel_prev) <= cfg.fuel_tol * max(abs(fuel), 1e-12)
             )
             fuel_prev = fuel
-            # New pairs that came close outside the pattern force a new setup.
-            pairs, obs = self._close_pairs(z, 1 + 0.5 * cfg.candidate_buffer)
-            new_pairs = pairs - {tuple(p) for p in self._pairs.tolist()}
-            new_obs = obs - {tuple(o) for o in self._obs.tolist()}
-            if new_pairs or new_obs:
-                # Grow generously (a wider buffer than the trigger), so that the pattern settles in few setups.
-                pairs, obs = self._close_pairs(z, 1 + cfg.growth_buffer)
-                new_pairs = pairs - {tuple(p) for p in self._pairs.tolist()}
-                new_obs = obs - {tuple(o) for o in self._obs.tolist()}
-                z = self._grow_pattern(z, new_pairs, new_obs)
-            elif converged:
-                break
-            else:
+            z, grown = self._grow_if_close(z)  # pairs that came close outside the pattern force a new setup
+            if not grown:
+                if converged:
+                    break
                 self._relinearize(z)
             if it == cfg.stall_iterations:
                 # ADMM jitter at the loose tolerance keeps this loop from settling: tighten it.
@@ -582,15 +573,18 @@ class Refiner:
             # (the LP optimum when there are no collision rows).
             candidates, extra = [self._candidate(z)], []  # extra: vertex plans, which never steer the stopping rules
             final_eps = cfg.final_eps if self._k_rows else cfg.convex_final_eps
-            for k, eps in enumerate(final_eps):
+            grown = True  # the final weights go in at the first solve and after every new setup
+            for eps in final_eps:
                 self._qp.update_settings(eps_abs=eps, eps_rel=eps, polishing=True)
-                self._relinearize(z, final=True, rho=self._final_rho() if k == 0 else None)
+                self._relinearize(z, final=True, rho=self._final_rho() if grown else None)
                 res = self._qp.solve(raise_error=False)
                 osqp_total += res.info.iter
                 if res.x is None or not np.all(np.isfinite(res.x)):
                     break
                 step = float(np.abs(res.x[self._w_cols] - z[self._w_cols]).max())
                 z = res.x
+                # Free of the trust region, a pair outside the pattern can come close: give it rows too.
+                z, grown = self._grow_if_close(z)
                 history.append(
                     IterationRecord(len(history) + 1, self._fuel(z), self._max_slack(z), step, res.info.iter,
                                     f"{res.info.status} (final, polish {res.info.status_polish})")
@@ -602,6 +596,8 @@ class Refiner:
                         extra.append((*vertex, evaluate(self.scenario, *vertex)))
                         if certified and extra[-1][2].feasible:
                             break  # the LP optimum, certified by its multipliers
+                if grown:
+                    continue  # the new rows have not been solved with yet
                 if res.info.status_polish == 1 and (
                     step <= cfg.final_step_tol * self.scaling.w_max or (self._k_rows and cfg.accept_polished)
                 ):
@@ -732,6 +728,18 @@ class Refiner:
         z = np.concatenate([z, np.zeros(len(self._pairs) + len(self._obs))])
         self._setup(z, None)
         return z
+
+    def _grow_if_close(self, z: np.ndarray) -> tuple[np.ndarray, bool]:
+        """If pairs outside the pattern came close in z, add them (and, generously, every pair within the wider
+        growth buffer, so that the pattern settles in few setups) and set the QP up again."""
+        cfg = self.settings
+        pairs, obs = self._close_pairs(z, 1 + 0.5 * cfg.candidate_buffer)
+        if not (pairs - {tuple(p) for p in self._pairs.tolist()} or obs - {tuple(o) for o in self._obs.tolist()}):
+            return z, False
+        pairs, obs = self._close_pairs(z, 1 + cfg.growth_buffer)
+        new_pairs = pairs - {tuple(p) for p in self._pairs.tolist()}
+        new_obs = obs - {tuple(o) for o in self._obs.tolist()}
+        return self._grow_pattern(z, new_pairs, new_obs), True
 
     def _grow_pattern(self, z: np.ndarray, new_pairs: set, new_obs: set) -> np.ndarray:
         """Add candidate rows and set the QP up again, keeping the iterate (new slacks start at zero)."""
