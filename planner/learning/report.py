@@ -34,11 +34,15 @@ PAPER = {
 HYBRID_N = {"di2d-1": 100, "di2d-10": 40, "pro-1": 100, "pro-10": 10}
 NOTES = {
     "pro-10": "Note: the pro-10 ground truth is the refiner's cold-start plan, a local optimum of a nonconvex "
-    "problem. The network is one per-agent net shared by the ten deputies, trained on pro-1 data: it plans each "
-    "deputy's own transfer and ignores the others, so its plans collide, and the refiner started from its guess "
-    "resolves the collisions. Its RMSE against the ground truth measures how far the collision-free plan moves "
-    "each deputy from its single-agent transfer. The paper's architecture (a joint network over all ten "
-    "deputies) was not trained for pro-10: the pro-10 data here is only the test split, against the paper's 30k.",
+    "problem, and different starts reach different local optima (a few percent apart in fuel). Three networks: "
+    "pro-10-joint (ours, default: one network over all ten deputies, trained on 1959 pro-10 instances solved by "
+    "the current refiner (the first 320 by the one before it), seeds 1000 on, disjoint from the test split); "
+    "pro-10-paper (the paper's architecture "
+    "on the same data); pro-10-per-agent (ours, one network shared by the deputies, trained on pro-1 data: it "
+    "plans each deputy's own transfer and ignores the others, so its plans collide). The cold start's first "
+    "step is itself the collision-free optimum (the independent transfers), so a guess helps only where it "
+    "anticipates the avoidance. The pro-10 data is 1959 instances against the paper's 30k: a cold solve takes "
+    "about 3 s on this 2-core machine, so 30k would take about 12 hours with both cores.",
 }
 # Families whose cold solves cost minutes: the cold side of the hybrid table is the datagen record.
 COLD_RECORDED: tuple[str, ...] = ()  # e.g. ("pro-10",) when its cold solves are too slow to repeat
@@ -326,9 +330,7 @@ def build(out: str | Path = "reports/paper.md", model_dir: str | Path = "models"
       "**ours**: same MLP trunk, output = control change through a fixed linear dynamics layer "
       "(u = u_me + P delta, states = rollout(u); u_me the minimum-energy transfer, P the projection that keeps x(T)), "
       "loss = MSE on standardized states + MSE on standardized controls (pro-1, pro-10: + mean |u| / mean |u_gt|, "
-      "`--fuel-weight 1`). pro-10 (ours) is one per-agent network shared by the ten deputies, trained on pro-1 data "
-      "only (no pro-10 training set was generated; pro-10 data only tests it); it ignores the other agents, and "
-      "the refiner resolves the collisions.\n")
+      "`--fuel-weight 1`). pro-10: see its section.\n")
 
     # ---- data ----
     w("## Data\n")
@@ -363,9 +365,8 @@ def build(out: str | Path = "reports/paper.md", model_dir: str | Path = "models"
                   for fam, h in gt_hashes.items())
       + f". The hybrid tables below use the current refiner, {current}, for every solve, cold starts included; "
       "where a ground truth is older, compare the hybrid table's cold-start fuel with the ground-truth fuel of the "
-      "same instances (given under each table). The full datasets are regenerated, not committed; sizes below 100k "
-      "(di2d-10) and 30k (pro-10) are what this shared 2-core machine reached in the session "
-      "(bench/results/datagen.json).\n")
+      "same instances (given under each table). The full datasets are regenerated, not committed; the pro-10 "
+      "size below 30k is what this shared 2-core machine reached in the session (bench/results/datagen.json).\n")
 
     # ---- per family ----
     ex_preds = {}
