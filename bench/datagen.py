@@ -1,6 +1,6 @@
 """Datagen throughput: single process vs a process pool, and the projected time for 100k di2d-10 instances.
 
-    .venv/bin/python bench/datagen.py [--family di2d-10] [--n 80] [--workers 2]
+    .venv/bin/python bench/datagen.py [--family di2d-10] [--n 600] [--workers 2]
 
 Writes bench/results/datagen.json. Targets (issue 3): pool rate >= 1.8x the single-process rate on 2
 cores; 100k di2d-10 instances within 60 minutes. The machine is shared: the load average before and
@@ -26,7 +26,7 @@ from planner.learning import datagen  # noqa: E402
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--family", default="di2d-10")
-    ap.add_argument("--n", type=int, default=80)
+    ap.add_argument("--n", type=int, default=600, help="instances per run; short runs measure the pool start-up")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--seed", type=int, default=10_000_000, help="first scenario seed (outside the datasets)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "datagen.json"))
