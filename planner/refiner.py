@@ -78,7 +78,7 @@ class RefinerSettings:
     prox_final_control: float = 1.0  # ... on the controls, after an SCP loop (the centre is near-optimal)
     prox_convex_control: float = 0.05  # ... on the controls without collision rows (the centre is the cold start)
     # OSQP tolerances of the final proximal solves. With collision rows the limit is a local optimum and many
-    # cheap inexact steps beat few exact ones (pro-10: a third of the ADMM iterations for +0.1-0.3 % fuel);
+    # cheap inexact steps beat few exact ones (pro-10, 2 seeds: a third of the ADMM iterations, +0.2-0.3 % fuel);
     # without them it is the LP optimum, which needs the tight tolerance.
     final_eps: tuple[float, ...] = (1e-4,) * 20
     convex_final_eps: tuple[float, ...] = (1e-4,) + (1e-5,) * 9
@@ -568,9 +568,9 @@ class Refiner:
 
         if status != SolverStatus.ERROR:
             # Final phase: proximal-point solves with a light proximal term on the controls, a tighter
-            # tolerance and polishing, until a polished solution stops moving. A
-            # polished solution is exact for its QP; its fixed point is the optimum of the convex problem
-            # (the LP optimum when there are no collision rows).
+            # tolerance and polishing, until a polished solution stops moving. A polished solution is exact
+            # for its QP; its fixed point is the optimum of the convex problem (the LP optimum when there are
+            # no collision rows).
             candidates, extra = [self._candidate(z)], []  # extra: vertex plans, which never steer the stopping rules
             final_eps = cfg.final_eps if self._k_rows else cfg.convex_final_eps
             grown = True  # the final weights go in at the first solve and after every new setup
@@ -593,7 +593,7 @@ class Refiner:
                 if not self._k_rows:
                     vertex, certified = self._vertex(z)
                     if vertex is not None:
-                        extra.append((*vertex, evaluate(self.scenario, *vertex)))
+                        extra.append(self._scored(vertex))
                         if certified and extra[-1][2].feasible:
                             break  # the LP optimum, certified by its multipliers
                 if grown:
@@ -609,7 +609,7 @@ class Refiner:
             if self._k_rows:
                 vertex, _ = self._vertex(z)
                 if vertex is not None:
-                    extra.append((*vertex, evaluate(self.scenario, *vertex)))
+                    extra.append(self._scored(vertex))
             candidates += extra
             if self._k_rows and not any(c[2].feasible for c in candidates):
                 # ADMM residuals exceeded the margin: one more solve about the best candidate, wider margin.
@@ -691,8 +691,11 @@ class Refiner:
         return lo, hi
 
     def _candidate(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, Metrics]:
-        states, controls = self._finish(z)
-        return states, controls, evaluate(self.scenario, states, controls)
+        return self._scored(self._finish(z))
+
+    def _scored(self, plan: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray, Metrics]:
+        """(states, controls, metrics) of a finished plan."""
+        return (*plan, evaluate(self.scenario, *plan))
 
     def _relinearize(self, z: np.ndarray, final: bool = False, rho: np.ndarray | None = None) -> None:
         """Re-linearize the collision rows at z and recentre the proximal term; rho: new proximal weights
@@ -733,13 +736,13 @@ class Refiner:
         """If pairs outside the pattern came close in z, add them (and, generously, every pair within the wider
         growth buffer, so that the pattern settles in few setups) and set the QP up again."""
         cfg = self.settings
+        known_pairs = {tuple(p) for p in self._pairs.tolist()}
+        known_obs = {tuple(o) for o in self._obs.tolist()}
         pairs, obs = self._close_pairs(z, 1 + 0.5 * cfg.candidate_buffer)
-        if not (pairs - {tuple(p) for p in self._pairs.tolist()} or obs - {tuple(o) for o in self._obs.tolist()}):
+        if pairs <= known_pairs and obs <= known_obs:
             return z, False
         pairs, obs = self._close_pairs(z, 1 + cfg.growth_buffer)
-        new_pairs = pairs - {tuple(p) for p in self._pairs.tolist()}
-        new_obs = obs - {tuple(o) for o in self._obs.tolist()}
-        return self._grow_pattern(z, new_pairs, new_obs), True
+        return self._grow_pattern(z, pairs - known_pairs, obs - known_obs), True
 
     def _grow_pattern(self, z: np.ndarray, new_pairs: set, new_obs: set) -> np.ndarray:
         """Add candidate rows and set the QP up again, keeping the iterate (new slacks start at zero)."""
@@ -786,9 +789,9 @@ class Refiner:
     def _vertex(self, z: np.ndarray) -> tuple[tuple[np.ndarray, np.ndarray] | None, bool]:
         """Each agent's controls moved to the best vertex near the QP iterate: saturated controls stay at the
         bound, and on every subset of the vertex_support largest others as large as the rank of the terminal
-        condition x(T) = goal, that condition is solved exactly, keeping the admissible solution with least fuel. When those
-        controls contain the optimal support, this is the exact LP vertex that OSQP's polishing often misses
-        on these degenerate problems (ADMM leaves a tail of tiny burns).
+        condition x(T) = goal, that condition is solved exactly, keeping the admissible solution with least
+        fuel. When those controls contain the optimal support, this is the exact LP vertex that OSQP's
+        polishing often misses on these degenerate problems (ADMM leaves a tail of tiny burns).
 
         Returns (plan or None when nothing changed, certified). certified: for every agent, multipliers lam of
         its terminal condition satisfy the LP's optimality conditions (the primer vector g_k . lam is
