@@ -34,11 +34,13 @@ def run_family(family: str, n: int, baseline_n: int, seed0: int, check_n: int = 
     ours, base = [], {solver: [] for solver in solvers}
     for k in range(max(n, check_n)):
         s = sample(family, seed0 + k)
-        r = refine(s)
+        t0 = time.perf_counter()
+        r = refine(s)  # timed whole, like the baseline: building the problem counts
+        wall = time.perf_counter() - t0
         ours.append(
             {
                 "seed": seed0 + k,
-                "wall_s": r.timings["total_s"],
+                "wall_s": wall,
                 "iterations": r.iterations,
                 "osqp_iterations": r.osqp_iterations,
                 "fuel": r.metrics.fuel,

@@ -5,6 +5,7 @@ State = position then velocity (nx = 2*dim); control = acceleration (nu = dim), 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -84,3 +85,28 @@ def rollout_maps(a: np.ndarray, b: np.ndarray, horizon: int) -> tuple[np.ndarray
         gamma[rows] = a @ gamma[prev]
         gamma[rows, t * nu : (t + 1) * nu] = b
     return phi, gamma
+
+
+@dataclass(frozen=True)
+class HorizonMaps:
+    """The linear maps of one (dynamics, dt, T), shared read-only by every scenario that has them:
+    a_t: (nx, nx), x(0) -> x(T); g: (nx, T*nu), u -> x(T); phi, gamma: the rollout maps."""
+
+    a_t: np.ndarray
+    g: np.ndarray
+    phi: np.ndarray
+    gamma: np.ndarray
+
+
+def horizon_maps(scenario: Scenario) -> HorizonMaps:
+    """The scenario's HorizonMaps, cached per (dynamics, dt, horizon): a service solves many scenarios of a family."""
+    return _horizon_maps(scenario.dynamics, scenario.dt, scenario.horizon)
+
+
+@lru_cache(maxsize=64)
+def _horizon_maps(dynamics: DoubleIntegrator | CWH, dt: float, horizon: int) -> HorizonMaps:
+    a, b = _discrete(dynamics, dt)
+    maps = HorizonMaps(np.linalg.matrix_power(a, horizon), control_to_final(a, b, horizon), *rollout_maps(a, b, horizon))
+    for m in (maps.a_t, maps.g, maps.phi, maps.gamma):
+        m.setflags(write=False)
+    return maps

@@ -33,9 +33,11 @@ Finishing makes each candidate plan exactly feasible: controls are clipped to th
 change of the unsaturated controls lands x(T) on the goal, and the states are rolled out with the exact
 dynamics. Collision rows carry a small relative margin so that these corrections cannot create overlap.
 Final-phase iterates also yield vertex candidates: saturated controls at the bound, the terminal condition
-solved exactly on a small subset of the largest other controls (`_vertex`). ADMM leaves a tail of tiny burns
+solved exactly on a small subset of the largest other controls (`_vertex`), then, where the primer vector
+asks for burns outside that subset, re-solved with them (simplex-like pivots). ADMM leaves a tail of tiny burns
 and OSQP's polishing often fails on these degenerate LPs; the vertex removes the tail. Without collision rows
-a vertex whose primer vector meets the LP optimality conditions ends the final phase: it is the LP optimum.
+a vertex whose primer vector meets the LP optimality conditions ends the final phase: it is the LP optimum,
+usually found from the first, loose solve.
 The best finished candidate is returned: feasible with least fuel, else least violation.
 """
 
@@ -44,13 +46,14 @@ from __future__ import annotations
 import time
 from dataclasses import asdict, dataclass, field
 from enum import StrEnum
+from functools import lru_cache
 from itertools import combinations
 
 import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from planner.dynamics import control_to_final, discrete, rollout_maps
+from planner.dynamics import discrete, horizon_maps
 from planner.guess import controls_from_states, interpolation
 from planner.metrics import Metrics, evaluate, state_scale
 from planner.scenario import Scenario
@@ -81,7 +84,9 @@ class RefinerSettings:
     # cheap inexact steps beat few exact ones (pro-10, 2 seeds: a third of the ADMM iterations, +0.2-0.3 % fuel);
     # without them it is the LP optimum, which needs the tight tolerance.
     final_eps: tuple[float, ...] = (1e-4,) * 20
-    convex_final_eps: tuple[float, ...] = (1e-4,) + (1e-5,) * 9
+    # Without collision rows a certified vertex usually ends the phase at the first solve, and a loose one
+    # already shows the optimal support (pro-1, 40 seeds: half the ADMM iterations, the same LP optimum).
+    convex_final_eps: tuple[float, ...] = (1e-3, 1e-4) + (1e-5,) * 8
     final_step_tol: float = 1e-7  # a polished final solve that moves the controls less than this ends the phase
     final_fuel_tol: float = 1e-4  # with collision rows: relative fuel change between final solves that ends the phase
     convex_fuel_tol: float = 1e-6  # ... and without collision rows
@@ -95,7 +100,8 @@ class RefinerSettings:
     eps_final: float = 1e-5  # ... for `solve_subproblem`
     infeasible_slack: float = 1e-5  # a final slack above this means no feasible plan was found
     vertex_tol: float = 1e-6  # finishing: controls within this (relative to u_max) of 0 or the bound are at it
-    vertex_support: int = 12  # ... and vertices on the this many largest other controls are tried
+    vertex_support: int = 8  # ... and vertices on the this many largest other controls are tried
+    vertex_pivots: int = 8  # ... then up to this many times, the burns the primer vector asks for are added
     collision_margin: float = 1e-3  # relative margin added to required distances
     convex_init: bool = True  # cold starts begin from the collision-free optimum of the straight line
     trust_radius: float = 1.0  # loop trust region, in units of the smallest required distance
@@ -215,6 +221,14 @@ def _perpendicular(v: np.ndarray) -> np.ndarray:
     return out / np.linalg.norm(out, axis=1, keepdims=True)
 
 
+@lru_cache(maxsize=128)
+def _subsets(k: int, r: int) -> np.ndarray:
+    """(C(k, r), r) index array of the r-subsets of range(k)."""
+    out = np.array(list(combinations(range(k), r)), dtype=int).reshape(-1, r)
+    out.setflags(write=False)
+    return out
+
+
 class Refiner:
     """SCP refiner for one scenario. Build once; call `refine` with any initial iterate."""
 
@@ -227,9 +241,8 @@ class Refiner:
         self.a_s = self.a * sc[None, :] / sc[:, None]  # D^-1 A D
         self.b_s = self.b * self.scaling.u_ref / sc[:, None]  # D^-1 B u_ref
         self.lay = _Layout(scenario.n_agents, scenario.horizon, scenario.nx, scenario.nu)
-        self._g = control_to_final(self.a, self.b, scenario.horizon)  # (nx, T*nu): u -> x(T)
-        self._a_t = np.linalg.matrix_power(self.a, scenario.horizon)  # (nx, nx): x(0) -> x(T)
-        self._phi, self._gamma = rollout_maps(self.a, self.b, scenario.horizon)
+        maps = horizon_maps(scenario)
+        self._g, self._a_t, self._phi, self._gamma = maps.g, maps.a_t, maps.phi, maps.gamma
         self.d_agent = scenario.agent_separation / self.scaling.length
         self.d_obs = scenario.obstacle_separation / self.scaling.length
         self.obs_c = scenario.obstacle_centers / self.scaling.length
@@ -571,11 +584,15 @@ class Refiner:
             # tolerance and polishing, until a polished solution stops moving. A polished solution is exact
             # for its QP; its fixed point is the optimum of the convex problem (the LP optimum when there are
             # no collision rows).
-            candidates, extra = [self._candidate(z)], []  # extra: vertex plans, which never steer the stopping rules
+            # extra: vertex plans, which never steer the stopping rules. A convex cold start's straight line is
+            # no candidate: the final solves start from it.
+            candidates = [self._candidate(z)] if self._k_rows or warm else []
+            extra = []
             final_eps = cfg.final_eps if self._k_rows else cfg.convex_final_eps
             grown = True  # the final weights go in at the first solve and after every new setup
             for eps in final_eps:
-                self._qp.update_settings(eps_abs=eps, eps_rel=eps, polishing=True)
+                # Polishing costs a factorization; a loose first convex solve only shows the vertex its support.
+                self._qp.update_settings(eps_abs=eps, eps_rel=eps, polishing=eps < 1e-3)
                 self._relinearize(z, final=True, rho=self._final_rho() if grown else None)
                 res = self._qp.solve(raise_error=False)
                 osqp_total += res.info.iter
@@ -589,28 +606,28 @@ class Refiner:
                     IterationRecord(len(history) + 1, self._fuel(z), self._max_slack(z), step, res.info.iter,
                                     f"{res.info.status} (final, polish {res.info.status_polish})")
                 )
-                candidates.append(self._candidate(z))
                 if not self._k_rows:
                     vertex, certified = self._vertex(z)
                     if vertex is not None:
                         extra.append(self._scored(vertex))
                         if certified and extra[-1][2].feasible:
-                            break  # the LP optimum, certified by its multipliers
+                            break  # the LP optimum, certified by its multipliers: no other candidate can beat it
+                candidates.append(self._candidate(z))
                 if grown:
                     continue  # the new rows have not been solved with yet
                 if res.info.status_polish == 1 and (
                     step <= cfg.final_step_tol * self.scaling.w_max or (self._k_rows and cfg.accept_polished)
                 ):
                     break
-                prev, last = candidates[-2][2], candidates[-1][2]
+                prev, last = candidates[-2][2] if len(candidates) > 1 else None, candidates[-1][2]
                 fuel_tol = cfg.final_fuel_tol if self._k_rows else cfg.convex_fuel_tol
-                if prev.feasible and last.feasible and abs(prev.fuel - last.fuel) <= fuel_tol * last.fuel:
+                if prev and prev.feasible and last.feasible and abs(prev.fuel - last.fuel) <= fuel_tol * last.fuel:
                     break  # a feasible plan whose fuel has stopped moving is final
             if self._k_rows:
                 vertex, _ = self._vertex(z)
                 if vertex is not None:
                     extra.append(self._scored(vertex))
-            candidates += extra
+            candidates = candidates + extra or [self._candidate(z)]
             if self._k_rows and not any(c[2].feasible for c in candidates):
                 # ADMM residuals exceeded the margin: one more solve about the best candidate, wider margin.
                 best = min(candidates, key=lambda c: c[2].relative_violations.max())
@@ -702,7 +719,7 @@ class Refiner:
         (the diagonal of P) from now on, else the current ones."""
         coll_vals, coll_lo = self._collision_values(z)
         lo, hi = self._bounds(z, coll_lo, final)
-        if rho is not None:
+        if rho is not None and not np.array_equal(rho, self._rho_now):  # a P update refactors: only when it changes
             self._qp.update(Px=rho)
             self._rho_now = rho
         rho = self._rho_now
@@ -791,7 +808,9 @@ class Refiner:
         bound, and on every subset of the vertex_support largest others as large as the rank of the terminal
         condition x(T) = goal, that condition is solved exactly, keeping the admissible solution with least
         fuel. When those controls contain the optimal support, this is the exact LP vertex that OSQP's
-        polishing often misses on these degenerate problems (ADMM leaves a tail of tiny burns).
+        polishing often misses on these degenerate problems (ADMM leaves a tail of tiny burns). When they do
+        not, the primer vector points at the missing burns (coasts where it exceeds 1, as in a simplex
+        pivot): up to vertex_pivots times, those join the support and the search is repeated.
 
         Returns (plan or None when nothing changed, certified). certified: for every agent, multipliers lam of
         its terminal condition satisfy the LP's optimality conditions (the primer vector g_k . lam is
@@ -808,46 +827,70 @@ class Refiner:
             sat = np.abs(u[i]) >= s.u_max - tol
             size = np.where(sat, 0.0, np.abs(u[i]))
             support = np.argsort(-size)[: cfg.vertex_support]
-            support = np.sort(support[size[support] > tol])
-            if support.size == 0:
-                certified = False
-                continue
+            support = support[size[support] > tol]
             u_sat = np.where(sat, np.sign(u[i]) * s.u_max, 0.0)
             rest = rhs[i] - g @ u_sat
-            # A vertex has as many nonzero free controls as the terminal equations have rank (below nx for an
-            # in-plane CWH transfer, whose out-of-plane rows are zero).
-            rank = np.linalg.matrix_rank(g[:, support])
-            subsets = np.array(list(combinations(support, rank)))  # (C, rank)
-            m = g[:, subsets].transpose(1, 0, 2)  # (C, nx, rank)
-            sol = np.einsum("ckn,n->ck", np.linalg.pinv(m), rest)  # (C, rank)
-            exact = np.abs(np.einsum("cnk,ck->cn", m, sol) - rest).max(axis=1) <= 1e-12 * max(1.0, np.abs(rest).max())
-            ok = exact & (np.abs(sol).max(axis=1) <= s.u_max)
-            if not ok.any():
-                certified = False
-                continue
-            best = np.flatnonzero(ok)[np.argmin(np.abs(sol[ok]).sum(axis=1))]
-            u[i] = u_sat
-            u[i, subsets[best]] = sol[best]
-            changed = True
-            certified = certified and self._primer_optimal(g, u[i], s.u_max, tol)
+            optimal = False
+            for _ in range(cfg.vertex_pivots + 1):
+                best = self._best_subset(g, np.sort(support), rest, s.u_max) if support.size else None
+                if best is None:
+                    break
+                u[i] = u_sat
+                u[i, best[0]] = best[1]
+                changed = True
+                optimal, primer = self._primer_optimal(g, u[i], s.u_max, tol, with_primer=True)
+                if optimal or primer is None:
+                    break
+                coast = (np.abs(u[i]) <= tol) & ~sat
+                enter = np.flatnonzero(coast & (np.abs(primer) > 1 + 1e-9))
+                if enter.size == 0:
+                    break
+                support = np.union1d(best[0], enter[np.argsort(-np.abs(primer[enter]))][:2])
+            certified = certified and optimal
         return (self._rollout(u) if changed else None), certified
 
     @staticmethod
-    def _primer_optimal(g: np.ndarray, u: np.ndarray, u_max: float, tol: float) -> bool:
+    def _best_subset(g: np.ndarray, support: np.ndarray, rest: np.ndarray, u_max: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """The least-fuel exact solution v of g[:, c] v = rest with |v| <= u_max, over the subsets c of support as
+        large as its rank: (c, v), or None when there is none."""
+        # A vertex has as many nonzero free controls as the terminal equations have rank (below nx for an
+        # in-plane CWH transfer, whose out-of-plane rows are zero).
+        rank = np.linalg.matrix_rank(g[:, support])
+        subsets = support[_subsets(support.size, rank)]  # (C, rank)
+        m = g[:, subsets].transpose(1, 0, 2)  # (C, nx, rank)
+        # Least squares on each subset by its normal equations, batched (a tiny ridge keeps singular subsets
+        # solvable); the cheapest few that pass a loose residual test are re-solved exactly.
+        mt = m.transpose(0, 2, 1)
+        mtm = mt @ m
+        mtm += 1e-13 * np.trace(mtm, axis1=1, axis2=2)[:, None, None] * np.eye(rank)
+        sol = np.linalg.solve(mtm, (mt @ rest)[..., None])[..., 0]  # (C, rank)
+        residual = np.abs(np.einsum("cnk,ck->cn", m, sol) - rest).max(axis=1)
+        scale = max(1.0, np.abs(rest).max())
+        ok = np.flatnonzero((residual <= 1e-8 * scale) & (np.abs(sol).max(axis=1) <= u_max * (1 + 1e-9)))
+        for c in ok[np.argsort(np.abs(sol[ok]).sum(axis=1))][:8]:
+            exact, *_ = np.linalg.lstsq(m[c], rest, rcond=None)
+            if np.abs(m[c] @ exact - rest).max() <= 1e-12 * scale and np.abs(exact).max() <= u_max:
+                return subsets[c], exact
+        return None
+
+    @staticmethod
+    def _primer_optimal(g: np.ndarray, u: np.ndarray, u_max: float, tol: float, with_primer: bool = False):
         """Whether controls u (T*nu,) minimize sum |u| among controls with the same g u and |u| <= u_max
-        (g: (nx, T*nu)), by the primer-vector conditions with multipliers fitted on the unsaturated burns."""
+        (g: (nx, T*nu)), by the primer-vector conditions with multipliers fitted on the unsaturated burns.
+        with_primer: return (optimal, primer vector (T*nu,) or None when there are no burns)."""
         sat = np.abs(u) >= u_max - tol
         burn = (np.abs(u) > tol) & ~sat
         if not burn.any():
-            return False
+            return (False, None) if with_primer else False
         lam, *_ = np.linalg.lstsq(g[:, burn].T, np.sign(u[burn]), rcond=None)
         primer = g.T @ lam
         coast = ~burn & ~sat
-        return bool(
+        optimal = bool(
             np.abs(primer[burn] - np.sign(u[burn])).max() <= 1e-7
             and np.all(np.abs(primer[coast]) <= 1 + 1e-9)
             and np.all(primer[sat] * np.sign(u[sat]) >= 1 - 1e-9)
         )
+        return (optimal, primer) if with_primer else optimal
 
 
 def refine(

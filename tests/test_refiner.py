@@ -59,6 +59,24 @@ def test_vertex_certificate_accepts_the_lp_optimum_and_rejects_a_costlier_plan()
     assert not Refiner._primer_optimal(g, u_bad, s.u_max, 1e-9 * s.u_max)
 
 
+def test_vertex_pivots_find_the_lp_optimum_when_the_iterate_misses_a_burn():
+    # An iterate with the LP optimum's smallest burn nearly gone and seven large spurious burns: the largest
+    # controls do not hold the optimal support, and the primer vector must lead the search back to it.
+    s = sample("pro-1", 0)
+    lp_fuel, u_opt = lp_optimum(s)
+    u = np.asarray(u_opt, float).reshape(1, -1)
+    burns = np.flatnonzero(np.abs(u[0]) > 1e-9)
+    u[0, burns[np.argmin(np.abs(u[0, burns]))]] *= 1e-3
+    coasts = np.flatnonzero((np.abs(u[0]) <= 1e-9) & (np.arange(u.size) % 3 != 2))  # in-plane axes
+    u[0, np.random.default_rng(0).choice(coasts, 7, replace=False)] = 0.2 * s.u_max
+    for pivots, expect_optimal in ((0, False), (8, True)):
+        r = Refiner(s, RefinerSettings(vertex_pivots=pivots))
+        plan, certified = r._vertex(r._to_z(*r._rollout(u)))
+        fuel = evaluate(s, *plan).fuel
+        assert certified == expect_optimal
+        assert (fuel == pytest.approx(lp_fuel, rel=1e-9)) == expect_optimal
+
+
 def test_osqp_subproblem_matches_cvxpy_clarabel():
     s = sample("di2d-10", 2)
     cold = refine(s)

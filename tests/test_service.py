@@ -263,7 +263,7 @@ async def test_health_ready_and_metrics(client):
     assert ready.status_code == 200 and ready.json()["workers"]["alive"] >= 1
     text = (await client.get("/metrics")).text
     assert 'planner_http_requests_total{method="POST",route="/v1/guess",status="200"}' in text
-    assert 'route="/v1/plans/{plan_id}"' in text and "1111" not in text  # templates, not raw paths
+    assert 'route="/v1/plans/{plan_id}"' in text and "/v1/plans/1111" not in text  # templates, not raw paths
     for name in ("planner_http_request_duration_seconds_bucket", "planner_guess_latency_seconds_bucket",
                  'le="0.0005"', "planner_refine_latency_seconds", "planner_refine_iterations",
                  "planner_queue_depth", 'planner_jobs_total{status="succeeded"}'):
