@@ -13,6 +13,8 @@ ball, so a subproblem solution with zero slack is feasible for the true problem.
 penalties (weight M), so an infeasible linearization still yields a step.
 
 Phases:
+0. The vertex of the initial iterate (see finishing, below): certified optimal for every agent's collision-free
+   LP and clear of every keep-out zone, it is the global optimum and is returned with no QP at all.
 1. Cold start only: the straight line is first replaced by the collision-free optimum (one loose QP), a far
    better linearization point than lines that cross each other.
 2. SCP loop at a loose OSQP tolerance: relinearize, recentre the proximal terms (positions in collision
@@ -104,6 +106,7 @@ class RefinerSettings:
     vertex_pivots: int = 8  # ... then up to this many times, the burns the primer vector asks for are added
     collision_margin: float = 1e-3  # relative margin added to required distances
     convex_init: bool = True  # cold starts begin from the collision-free optimum of the straight line
+    certify_start: bool = True  # first try the vertex of the initial iterate: certified optimal and clear, it is final
     trust_radius: float = 1.0  # loop trust region, in units of the smallest required distance
     candidate_buffer: float = 0.5  # pairs closer than (1 + buffer) * d in the initial iterate get rows
     deep_fraction: float = 0.5  # centres closer than this * d: the normal is taken across the motion
@@ -529,6 +532,14 @@ class Refiner:
         z = self._to_z(np.asarray(states, float), np.asarray(controls, float))
         self._setups = 0
         self._margin = cfg.collision_margin
+        if cfg.certify_start:
+            vertex, certified = self._vertex(z)
+            if certified and (start := self._scored(vertex))[2].feasible:
+                # Each agent's collision-free LP is solved exactly, and the plan is clear of everything: no
+                # constraint left out binds, so this is the global optimum and no QP is needed. A good network
+                # guess often is one (pro-1: 30 of 30 guesses).
+                message = "the initial iterate's vertex is the certified optimum"
+                return self._result(SolverStatus.CONVERGED, message, [start], [], 0, t_start, 0.0, 0.0, warm)
         osqp_total = 0
         has_geometry = self.scenario.n_agents > 1 or self.scenario.n_obstacles > 0
         if not warm and cfg.convex_init and has_geometry:
@@ -644,7 +655,11 @@ class Refiner:
         else:
             candidates = [self._candidate(z)]
         t_solve = time.perf_counter() - t_start - t_setup
-        # The best finished plan: feasible and least fuel, else least violation.
+        return self._result(status, message, candidates, history, osqp_total, t_start, t_setup, t_solve, warm)
+
+    def _result(self, status: SolverStatus, message: str, candidates: list, history: list[IterationRecord],
+                osqp_total: int, t_start: float, t_setup: float, t_solve: float, warm: bool) -> RefineResult:
+        """The result of the best finished candidate: feasible and least fuel, else least violation."""
         final_states, final_controls, metrics = min(
             candidates, key=lambda c: (not c[2].feasible, c[2].fuel if c[2].feasible else c[2].relative_violations.max())
         )

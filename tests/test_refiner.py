@@ -77,6 +77,22 @@ def test_vertex_pivots_find_the_lp_optimum_when_the_iterate_misses_a_burn():
         assert (fuel == pytest.approx(lp_fuel, rel=1e-9)) == expect_optimal
 
 
+def test_a_start_at_the_lp_optimum_is_certified_and_returned_without_a_qp():
+    s = sample("pro-1", 3)
+    lp_fuel, u_opt = lp_optimum(s)
+    r0 = Refiner(s)
+    states, controls = r0._rollout(np.asarray(u_opt, float).reshape(1, -1))
+    r = r0.refine(states, controls)
+    assert r.status == SolverStatus.CONVERGED and r.metrics.feasible
+    assert r.iterations == 0 and r.osqp_iterations == 0 and r.setups == 0
+    assert r.metrics.fuel == pytest.approx(lp_fuel, rel=1e-9)
+    # Half the optimal burns is the same vertex: re-solved exactly, it is certified too.
+    assert Refiner(s).refine(states, 0.5 * controls).osqp_iterations == 0
+    # The straight line's controls burn at every step: they go through the QPs, to the same optimum.
+    r = Refiner(s).refine()
+    assert r.osqp_iterations > 0 and r.metrics.fuel == pytest.approx(lp_fuel, rel=1e-9)
+
+
 def test_osqp_subproblem_matches_cvxpy_clarabel():
     s = sample("di2d-10", 2)
     cold = refine(s)
