@@ -20,7 +20,9 @@ Phases:
 2. SCP loop at a loose OSQP tolerance: relinearize, recentre the proximal terms (positions in collision
    rows, controls) and the trust region, solve. Converged when the slacks are below slack_tol and either
    the largest position step is below step_tol or the relative fuel change is below fuel_tol; after
-   stall_iterations the tolerance tightens; max_iterations otherwise. Without collision rows there is no loop.
+   stall_iterations the tolerance tightens; a loop that stops moving with a slack left (a stationary point of
+   the penalized problem) hands over to the final phase; max_iterations otherwise. Without collision rows
+   there is no loop.
 3. Final phase: slacks pinned to zero (hard constraints), no trust region, a lighter proximal term, a tighter
    tolerance and polishing; each solve is relinearized at the one before (proximal-point steps), until a
    polished solution stops moving or a feasible plan's fuel settles. Without collision rows its limit is the
@@ -29,11 +31,14 @@ Phases:
 Lifecycle (OSQP's own): the QP is set up once per problem with a fixed sparsity pattern; each iteration only
 `update`s the collision-row values, the bounds and the linear cost, and OSQP reuses its primal and dual
 iterates as the warm start. The pattern is rebuilt only if a pair outside it comes close; it then grows
-with a wider buffer so that it settles in few setups.
+with a wider buffer so that it settles in few setups, and the new setup is warm-started with the duals of
+the rows the two patterns share.
 
 Finishing makes each candidate plan exactly feasible: controls are clipped to the bound, a minimum-norm
 change of the unsaturated controls lands x(T) on the goal, and the states are rolled out with the exact
-dynamics. Collision rows carry a small relative margin so that these corrections cannot create overlap.
+dynamics. Collision rows carry a small relative margin so that these corrections rarely create overlap; where
+ADMM's residuals exceed it, the minimum-norm control change that moves the overlapping pairs apart (to first
+order, keeping x(T)) repairs the plan (`_repair`).
 Final-phase iterates also yield vertex candidates: saturated controls at the bound, the terminal condition
 solved exactly on a small subset of the largest other controls (`_vertex`), then, where the primer vector
 asks for burns outside that subset, re-solved with them (simplex-like pivots). ADMM leaves a tail of tiny burns
@@ -98,6 +103,7 @@ class RefinerSettings:
     slack_tol: float = 1e-3  # largest slack tolerated in the loop (ADMM accuracy there is eps_loose)
     eps_loose: float = 1e-3  # OSQP tolerance during the SCP loop
     stall_iterations: int = 15  # a loop still running after this many iterations ...
+    stuck_iterations: int = 3  # ... and one that moved less than step_tol / 10 this many times in a row ends
     eps_stalled: float = 1e-4  # ... continues at this tolerance
     eps_final: float = 1e-5  # ... for `solve_subproblem`
     infeasible_slack: float = 1e-5  # a final slack above this means no feasible plan was found
@@ -105,6 +111,7 @@ class RefinerSettings:
     vertex_support: int = 8  # ... and vertices on the this many largest other controls are tried
     vertex_pivots: int = 8  # ... then up to this many times, the burns the primer vector asks for are added
     collision_margin: float = 1e-3  # relative margin added to required distances
+    repair_limit: float = 1e-2  # finished plans that overlap by at most this (relative) are repaired (`_repair`)
     convex_init: bool = True  # cold starts begin from the collision-free optimum of the straight line
     certify_start: bool = True  # first try the vertex of the initial iterate: certified optimal and clear, it is final
     trust_radius: float = 1.0  # loop trust region, in units of the smallest required distance
@@ -383,8 +390,9 @@ class Refiner:
             out.append(diff / np.linalg.norm(diff, axis=1, keepdims=True))
         return out[0], out[1]
 
-    def _setup(self, z: np.ndarray, y: np.ndarray | None) -> None:
-        """(Re)build the QP with the current candidate pattern and set up OSQP, warm-started at (z, y)."""
+    def _setup(self, z: np.ndarray, carry: tuple | None = None) -> None:
+        """(Re)build the QP with the current candidate pattern and set up OSQP, warm-started at z and, given the
+        previous pattern's `_dual_carry`, at its duals on the rows the two patterns share."""
         lay, dim = self.lay, self.scenario.dim
         n_pairs, n_obs = len(self._pairs), len(self._obs)
         k_rows = n_pairs + n_obs
@@ -459,11 +467,44 @@ class Refiner:
             alpha=self.settings.alpha,
             **self.settings.osqp_extra,
         )
-        if y is not None and y.size == n_rows:
-            self._qp.warm_start(x=z, y=y)
+        if carry is not None:
+            self._qp.warm_start(x=z, y=self._carried_duals(carry, n_rows))
         else:
             self._qp.warm_start(x=z)
+        self._y = None  # no solution of this QP yet
         self._setups += 1
+
+    def _solve(self):
+        """One OSQP solve; its duals are kept for a later setup (`_dual_carry`)."""
+        res = self._qp.solve(raise_error=False)
+        self._y = res.y if res.y is not None and np.all(np.isfinite(res.y)) else None
+        return res
+
+    def _row_index(self) -> dict:
+        """Collision-row position of each candidate pair, keyed ("p", i, j, t) or ("o", i, m, t)."""
+        keys = [("p", *p) for p in self._pairs.tolist()] + [("o", *o) for o in self._obs.tolist()]
+        return {key: n for n, key in enumerate(keys)}
+
+    def _dual_carry(self) -> tuple | None:
+        """What a new setup needs to keep the duals of the last solve: (y, row index, trust-region columns)."""
+        return None if self._y is None else (self._y, self._row_index(), self._tr_cols)
+
+    def _carried_duals(self, carry: tuple, n_rows: int) -> np.ndarray:
+        """Duals for the new rows: the core rows' as they were; collision, slack-bound and trust-region rows by
+        their pair or column; zero for the rows that are new. Saves ADMM the iterations to rebuild them."""
+        y_old, old_index, old_tr = carry
+        r0, k, k_old = self._core_rows, self._k_rows, len(old_index)
+        y = np.zeros(n_rows)
+        y[:r0] = y_old[:r0]
+        src = np.array([old_index.get(key, -1) for key in self._row_index()], dtype=int)
+        have = np.flatnonzero(src >= 0)
+        y[r0 + have] = y_old[r0 + src[have]]
+        y[r0 + k + have] = y_old[r0 + k_old + src[have]]
+        tr_pos = {c: n for n, c in enumerate(old_tr.tolist())}
+        src = np.array([tr_pos.get(c, -1) for c in self._tr_cols.tolist()], dtype=int)
+        have = np.flatnonzero(src >= 0)
+        y[r0 + 2 * k + have] = y_old[r0 + 2 * k_old + src[have]]
+        return y
 
     def _collision_values(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Values of the collision entries (in `_coll_r/_coll_c` order) and the rows' lower bounds at z."""
@@ -531,6 +572,7 @@ class Refiner:
             controls = controls_from_states(self.scenario, states)
         z = self._to_z(np.asarray(states, float), np.asarray(controls, float))
         self._setups = 0
+        self._y = None
         self._margin = cfg.collision_margin
         if cfg.certify_start:
             vertex, certified = self._vertex(z)
@@ -546,8 +588,8 @@ class Refiner:
             # Cold start: the straight line is first improved to the collision-free optimum (one loose QP),
             # a far better linearization point than lines that cross each other.
             self._pairs = self._obs = np.zeros((0, 3), dtype=int)
-            self._setup(z, None)
-            res = self._qp.solve(raise_error=False)
+            self._setup(z)
+            res = self._solve()
             osqp_total += res.info.iter
             if res.x is not None and np.all(np.isfinite(res.x)):
                 z = res.x[: self.lay.n_core]
@@ -558,12 +600,13 @@ class Refiner:
         status = SolverStatus.CONVERGED
         message = ""
         fuel_prev = np.inf
+        stuck = 0  # consecutive loop iterations that moved less than step_tol / 10
         # Without collision rows the problem is convex: the final solve alone is exact.
         for it in range(1, cfg.max_iterations + 1 if self._k_rows else 1):
             if cfg.time_limit_s is not None and time.perf_counter() - t_start > cfg.time_limit_s:
                 status, message = SolverStatus.TIME_LIMIT, f"stopped after {cfg.time_limit_s} s"
                 break
-            res = self._qp.solve(raise_error=False)
+            res = self._solve()
             osqp_total += res.info.iter
             if res.x is None or not np.all(np.isfinite(res.x)):
                 status, message = SolverStatus.ERROR, f"OSQP returned no solution ({res.info.status})"
@@ -578,9 +621,14 @@ class Refiner:
                 step <= cfg.step_tol or abs(fuel - fuel_prev) <= cfg.fuel_tol * max(abs(fuel), 1e-12)
             )
             fuel_prev = fuel
+            # A loop that stops moving with its slack still above slack_tol sits at a stationary point of the
+            # penalized problem: leave it to the final phase, whose hard constraints decide feasibility.
+            stuck = stuck + 1 if step <= 0.1 * cfg.step_tol else 0
             z, grown = self._grow_if_close(z)  # pairs that came close outside the pattern force a new setup
             if not grown:
-                if converged:
+                if converged or stuck >= cfg.stuck_iterations:
+                    if not converged:
+                        message = f"SCP loop stalled at slack {slack:.2g}; the final phase took over"
                     break
                 self._relinearize(z)
             if it == cfg.stall_iterations:
@@ -605,7 +653,7 @@ class Refiner:
                 # Polishing costs a factorization; a loose first convex solve only shows the vertex its support.
                 self._qp.update_settings(eps_abs=eps, eps_rel=eps, polishing=eps < 1e-3)
                 self._relinearize(z, final=True, rho=self._final_rho() if grown else None)
-                res = self._qp.solve(raise_error=False)
+                res = self._solve()
                 osqp_total += res.info.iter
                 if res.x is None or not np.all(np.isfinite(res.x)):
                     break
@@ -646,7 +694,7 @@ class Refiner:
                 self._margin = 10 * cfg.collision_margin
                 self._qp.update_settings(eps_abs=cfg.eps_final, eps_rel=cfg.eps_final, polishing=True)
                 self._relinearize(zb, final=True)
-                res = self._qp.solve(raise_error=False)
+                res = self._solve()
                 osqp_total += res.info.iter
                 if res.x is not None and np.all(np.isfinite(res.x)):
                     candidates.append(self._candidate(res.x))
@@ -665,8 +713,9 @@ class Refiner:
         )
         if status != SolverStatus.ERROR and not metrics.feasible:
             status = SolverStatus.INFEASIBLE
-            message = message or (
-                f"no feasible plan found: largest relative violation {metrics.relative_violations.max():.3g}"
+            message = "; ".join(
+                filter(None, [message, f"no feasible plan found: largest relative violation "
+                                       f"{metrics.relative_violations.max():.3g}"])
             )
         total = time.perf_counter() - t_start
         return RefineResult(
@@ -688,13 +737,14 @@ class Refiner:
         term nearly off, solved once by OSQP (polished). For cross-checks against a reference formulation.
         Returns (fuel, states, controls) of the QP solution; the candidate rows are in `pairs`/`obstacle_pairs`."""
         self._setups = 0
+        self._y = None
         self._margin = self.settings.collision_margin
         z = self._to_z(np.asarray(states, float), np.asarray(controls, float))
         z = self._start_pattern(z)
         self._relinearize(z, final=True, rho=self._final_rho())
         for eps in (self.settings.eps_final, 1e-7, 1e-9):  # tighten until polishing succeeds
             self._qp.update_settings(eps_abs=eps, eps_rel=eps, polishing=True, max_iter=20000)
-            res = self._qp.solve(raise_error=False)
+            res = self._solve()
             if res.info.status_polish == 1:
                 break
         x, u = self._from_z(res.x)
@@ -723,7 +773,62 @@ class Refiner:
         return lo, hi
 
     def _candidate(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, Metrics]:
-        return self._scored(self._finish(z))
+        """The finished plan of QP iterate z, scored; where ADMM's residuals left a small overlap, repaired."""
+        plan = self._finish(z)
+        scored = self._scored(plan)
+        rel = scored[2].relative_violations
+        if not scored[2].feasible and max(rel.collision, rel.obstacle) <= self.settings.repair_limit:
+            for _ in range(3):  # a repair can nudge a pair that was just clear: repeat on what is left
+                plan = self._repair(*plan)
+                if plan is None:
+                    break
+                if (fixed := self._scored(plan))[2].feasible:
+                    return fixed
+        return scored
+
+    def _repair(self, states: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Remove a small overlap exactly: the minimum-norm control change that moves each pair (agent-agent or
+        agent-obstacle, any step) closer than required apart along its normal, to first order, while keeping
+        every x(T). The overlaps come from ADMM residuals (about 1e-4 of the distance), so the first-order move
+        is exact to far below the feasibility tolerance. None when nothing overlaps or the change would push a
+        control past u_max."""
+        s = self.scenario
+        dim, nx, n_u = s.dim, s.nx, s.horizon * s.nu
+        pos = states[:, :, :dim]
+        target = 1 + 1e-5  # a sliver above the required distance, so that rounding cannot undo the repair
+        rows = []  # (agent i, agent j or -1, step t, unit normal, needed move)
+        if s.n_agents > 1:
+            iu, ju = np.triu_indices(s.n_agents, 1)
+            diff = pos[iu] - pos[ju]  # (P, T+1, dim)
+            dist = np.linalg.norm(diff, axis=-1)
+            for p, t in zip(*np.nonzero(dist < s.agent_separation * target), strict=True):
+                rows.append((iu[p], ju[p], t, diff[p, t] / dist[p, t], s.agent_separation * target - dist[p, t]))
+        for m in range(s.n_obstacles):
+            diff = pos - s.obstacle_centers[m]  # (N, T+1, dim)
+            dist = np.linalg.norm(diff, axis=-1)
+            for i, t in zip(*np.nonzero(dist < s.obstacle_separation[m] * target), strict=True):
+                rows.append((i, -1, t, diff[i, t] / dist[i, t], s.obstacle_separation[m] * target - dist[i, t]))
+        if not rows or len(rows) > 10 * s.n_agents * nx:
+            return None
+        agents = sorted({r[0] for r in rows} | {r[1] for r in rows if r[1] >= 0})
+        col = {a: k * n_u for k, a in enumerate(agents)}
+        m = np.zeros((len(rows) + len(agents) * nx, len(agents) * n_u))
+        rhs = np.zeros(m.shape[0])
+        for k, (i, j, t, normal, need) in enumerate(rows):
+            move = normal @ self._gamma[t * nx : t * nx + dim]  # (T*nu,): change of n . p(t) per control
+            m[k, col[i] : col[i] + n_u] += move
+            if j >= 0:
+                m[k, col[j] : col[j] + n_u] -= move
+            rhs[k] = need
+        for k, a in enumerate(agents):
+            m[len(rows) + k * nx : len(rows) + (k + 1) * nx, col[a] : col[a] + n_u] = self._g  # x(T) stays
+        delta, *_ = np.linalg.lstsq(m, rhs, rcond=None)
+        u = controls.reshape(s.n_agents, -1).copy()
+        for a in agents:
+            u[a] += delta[col[a] : col[a] + n_u]
+        if np.abs(u).max() > s.u_max:
+            return None
+        return self._rollout(u)
 
     def _scored(self, plan: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray, Metrics]:
         """(states, controls, metrics) of a finished plan."""
@@ -758,10 +863,11 @@ class Refiner:
         """Candidate rows for the pairs close in iterate z (core variables only); set OSQP up; returns z
         extended by the rows' slacks (zero)."""
         pairs, obs = self._close_pairs(z, 1 + self.settings.candidate_buffer)
+        carry = self._dual_carry()
         self._pairs = np.array(sorted(pairs), dtype=int).reshape(-1, 3)
         self._obs = np.array(sorted(obs), dtype=int).reshape(-1, 3)
         z = np.concatenate([z, np.zeros(len(self._pairs) + len(self._obs))])
-        self._setup(z, None)
+        self._setup(z, carry)
         return z
 
     def _grow_if_close(self, z: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -780,6 +886,7 @@ class Refiner:
         """Add candidate rows and set the QP up again, keeping the iterate (new slacks start at zero)."""
         lay = self.lay
         old_pairs, old_obs = self._pairs, self._obs
+        carry = self._dual_carry()
         old_slack = z[lay.n_core :]
         pairs = sorted({tuple(p) for p in old_pairs.tolist()} | new_pairs)
         obs = sorted({tuple(o) for o in old_obs.tolist()} | new_obs)
@@ -789,7 +896,7 @@ class Refiner:
         self._obs = np.array(obs, dtype=int).reshape(-1, 3)
         slack = [keep.get(p, 0.0) for p in pairs] + [keep_o.get(o, 0.0) for o in obs]
         z = np.concatenate([z[: lay.n_core], np.array(slack, dtype=float)])
-        self._setup(z, None)
+        self._setup(z, carry)
         return z
 
     def _finish(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -93,6 +93,30 @@ def test_a_start_at_the_lp_optimum_is_certified_and_returned_without_a_qp():
     assert r.osqp_iterations > 0 and r.metrics.fuel == pytest.approx(lp_fuel, rel=1e-9)
 
 
+def test_repair_removes_a_small_overlap_and_keeps_the_boundary_states():
+    s = sample("di2d-10", 3)
+    r = Refiner(s)
+    plan = r.refine()
+    assert plan.metrics.feasible
+    # Push agent i toward agent j at their closest step by 0.2 % of the required distance, keeping x(T).
+    pos = plan.states[:, :, : s.dim]
+    dist = np.linalg.norm(pos[:, None] - pos[None], axis=-1) + np.eye(s.n_agents)[:, :, None] * 1e9
+    dist[:, :, [0, -1]] = 1e9  # interior steps only: the boundary states are fixed
+    i, j, t = np.unravel_index(np.argmin(dist), dist.shape)
+    normal = (pos[i, t] - pos[j, t]) / dist[i, j, t]
+    rows = np.vstack([normal @ r._gamma[t * s.nx : t * s.nx + s.dim], r._g])
+    delta = np.linalg.lstsq(rows, np.r_[-(dist[i, j, t] - s.agent_separation) - 2e-3 * s.agent_separation,
+                                        np.zeros(s.nx)], rcond=None)[0]
+    u = plan.controls.reshape(s.n_agents, -1).copy()
+    u[i] += delta
+    broken = evaluate(s, *r._rollout(u))
+    assert 1e-3 < broken.relative_violations.collision < 1e-2
+    fixed = r._repair(*r._rollout(u))
+    m = evaluate(s, *fixed)
+    assert m.feasible and m.relative_violations.boundary <= 1e-9
+    assert np.abs(fixed[1] - u.reshape(fixed[1].shape)).max() <= 0.05 * s.u_max  # a small change
+
+
 def test_osqp_subproblem_matches_cvxpy_clarabel():
     s = sample("di2d-10", 2)
     cold = refine(s)
