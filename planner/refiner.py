@@ -112,7 +112,9 @@ class RefinerSettings:
     vertex_pivots: int = 8  # ... then up to this many times, the burns the primer vector asks for are added
     collision_margin: float = 1e-3  # relative margin added to required distances
     repair_limit: float = 1e-2  # finished plans that overlap by at most this (relative) are repaired (`_repair`)
-    convex_init: bool = True  # cold starts begin from the collision-free optimum of the straight line
+    convex_init: bool = True  # cold starts begin from the collision-free optimum of the straight line ...
+    coarse_factor: int = 5  # ... or, for long horizons, from the plan on a grid this many times coarser
+    coarse_min_steps: int = 10  # ... when that grid still has this many steps
     certify_start: bool = True  # first try the vertex of the initial iterate: certified optimal and clear, it is final
     trust_radius: float = 1.0  # loop trust region, in units of the smallest required distance
     candidate_buffer: float = 0.5  # pairs closer than (1 + buffer) * d in the initial iterate get rows
@@ -122,6 +124,7 @@ class RefinerSettings:
     polish: bool = False
     osqp_extra: dict = field(default_factory=dict)  # further OSQP settings, passed to setup as they are
     alpha: float = 1.6
+    check_termination: int = 10  # OSQP checks convergence every this many ADMM iterations (its default: 25)
 
 
 @dataclass
@@ -465,6 +468,7 @@ class Refiner:
             check_dualgap=False,
             warm_starting=True,
             alpha=self.settings.alpha,
+            check_termination=self.settings.check_termination,
             **self.settings.osqp_extra,
         )
         if carry is not None:
@@ -583,8 +587,19 @@ class Refiner:
                 message = "the initial iterate's vertex is the certified optimum"
                 return self._result(SolverStatus.CONVERGED, message, [start], [], 0, t_start, 0.0, 0.0, warm)
         osqp_total = 0
+        history: list[IterationRecord] = []
         has_geometry = self.scenario.n_agents > 1 or self.scenario.n_obstacles > 0
-        if not warm and cfg.convex_init and has_geometry:
+        coarse = self._coarse_start() if not warm and has_geometry else None
+        if coarse is not None:
+            # Cold start of a long horizon: the same scenario solved on a coarser grid. Its controls, held over
+            # each coarse step, are an exact plan on this grid and a near-optimal start (pro-10, 12 seeds: about
+            # 0.6x the time of the start below, fuel 0.99x).
+            z = self._to_z(*self._rollout(np.repeat(coarse.controls, cfg.coarse_factor, axis=1).reshape(self.lay.n, -1)))
+            osqp_total += coarse.osqp_iterations
+            history.append(IterationRecord(0, coarse.metrics.fuel, float("nan"), float("nan"), coarse.osqp_iterations,
+                                           f"coarse start: T={coarse.controls.shape[1]}, {coarse.iterations} "
+                                           f"iterations, {coarse.status.value}"))
+        elif not warm and cfg.convex_init and has_geometry:
             # Cold start: the straight line is first improved to the collision-free optimum (one loose QP),
             # a far better linearization point than lines that cross each other.
             self._pairs = self._obs = np.zeros((0, 3), dtype=int)
@@ -596,7 +611,6 @@ class Refiner:
         z = self._start_pattern(z)
         t_setup = time.perf_counter() - t_start
 
-        history: list[IterationRecord] = []
         status = SolverStatus.CONVERGED
         message = ""
         fuel_prev = np.inf
@@ -789,9 +803,9 @@ class Refiner:
     def _repair(self, states: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """Remove a small overlap exactly: the minimum-norm control change that moves each pair (agent-agent or
         agent-obstacle, any step) closer than required apart along its normal, to first order, while keeping
-        every x(T). The overlaps come from ADMM residuals (about 1e-4 of the distance), so the first-order move
-        is exact to far below the feasibility tolerance. None when nothing overlaps or the change would push a
-        control past u_max."""
+        every x(T) and every saturated burn. The overlaps come from ADMM residuals (about 1e-4 of the
+        distance), so the first-order move is exact to far below the feasibility tolerance. None when nothing
+        overlaps or the change would push a control past u_max."""
         s = self.scenario
         dim, nx, n_u = s.dim, s.nx, s.horizon * s.nu
         pos = states[:, :, :dim]
@@ -820,10 +834,11 @@ class Refiner:
             if j >= 0:
                 m[k, col[j] : col[j] + n_u] -= move
             rhs[k] = need
+        u = controls.reshape(s.n_agents, -1).copy()
         for k, a in enumerate(agents):
             m[len(rows) + k * nx : len(rows) + (k + 1) * nx, col[a] : col[a] + n_u] = self._g  # x(T) stays
+            m[:, col[a] : col[a] + n_u][:, np.abs(u[a]) >= s.u_max * (1 - 1e-9)] = 0.0  # saturated burns stay
         delta, *_ = np.linalg.lstsq(m, rhs, rcond=None)
-        u = controls.reshape(s.n_agents, -1).copy()
         for a in agents:
             u[a] += delta[col[a] : col[a] + n_u]
         if np.abs(u).max() > s.u_max:
@@ -858,6 +873,18 @@ class Refiner:
         rho = np.full_like(self._rho, cfg.prox_final)
         rho[self._w_cols] = cfg.prox_final_control if self._k_rows else cfg.prox_convex_control
         return rho
+
+    def _coarse_start(self) -> RefineResult | None:
+        """The scenario refined cold on a grid coarse_factor times coarser (same start, goal and u_max), when the
+        horizon divides into at least coarse_min_steps such steps; None otherwise or when that plan failed."""
+        f, s = self.settings.coarse_factor, self.scenario
+        if f <= 1 or s.horizon % f or s.horizon // f < self.settings.coarse_min_steps:
+            return None
+        # A copy keeps the cached starts, goals and obstacle centres, which do not depend on horizon or dt.
+        coarse = s.model_copy(update={"horizon": s.horizon // f, "dt": s.dt * f})
+        result = Refiner(coarse, self.settings).refine()  # itself coarse-started where its horizon allows
+        self._setups += result.setups
+        return result if result.metrics.feasible else None
 
     def _start_pattern(self, z: np.ndarray) -> np.ndarray:
         """Candidate rows for the pairs close in iterate z (core variables only); set OSQP up; returns z

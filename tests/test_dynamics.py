@@ -63,3 +63,14 @@ def test_rollout_maps_match_the_step_by_step_rollout():
     phi, gamma = rollout_maps(a, b, s.horizon)
     stacked = (s.starts @ phi.T + u.reshape(s.n_agents, -1) @ gamma.T).reshape(s.n_agents, s.horizon + 1, 6)
     np.testing.assert_allclose(stacked, rollout(a, b, s.starts, u), rtol=0, atol=1e-9 * np.abs(s.starts).max())
+
+
+def test_a_control_held_over_k_steps_is_one_step_of_k_dt():
+    # Why a coarse plan is an exact fine plan: ZOH over k steps of dt equals one step of k * dt.
+    s = sample("pro-1", 0)
+    k = 5
+    coarse = s.model_copy(update={"horizon": s.horizon // k, "dt": s.dt * k})
+    u = np.random.default_rng(0).uniform(-s.u_max, s.u_max, (1, coarse.horizon, s.nu))
+    x_coarse = rollout(*discrete(coarse), s.starts, u)
+    x_fine = rollout(*discrete(s), s.starts, np.repeat(u, k, axis=1))
+    np.testing.assert_allclose(x_fine[:, ::k], x_coarse, rtol=1e-9, atol=1e-9 * np.abs(x_coarse).max())

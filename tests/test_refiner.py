@@ -7,7 +7,7 @@ from planner.families import sample
 from planner.metrics import evaluate
 from planner.reference import cvxpy_subproblem, lp_optimum
 from planner.refiner import Refiner, RefinerSettings, SolverStatus, refine
-from planner.scenario import load_scenario
+from planner.scenario import Scenario, load_scenario
 
 
 def single_agent(goal, dim=2, **kw):
@@ -105,16 +105,28 @@ def test_repair_removes_a_small_overlap_and_keeps_the_boundary_states():
     i, j, t = np.unravel_index(np.argmin(dist), dist.shape)
     normal = (pos[i, t] - pos[j, t]) / dist[i, j, t]
     rows = np.vstack([normal @ r._gamma[t * s.nx : t * s.nx + s.dim], r._g])
+    rows[:, np.abs(plan.controls[i].reshape(-1)) >= s.u_max * (1 - 1e-9)] = 0.0  # saturated burns stay
     delta = np.linalg.lstsq(rows, np.r_[-(dist[i, j, t] - s.agent_separation) - 2e-3 * s.agent_separation,
                                         np.zeros(s.nx)], rcond=None)[0]
     u = plan.controls.reshape(s.n_agents, -1).copy()
     u[i] += delta
     broken = evaluate(s, *r._rollout(u))
-    assert 1e-3 < broken.relative_violations.collision < 1e-2
+    assert 1e-3 < broken.relative_violations.collision < 1e-2 and broken.relative_violations.control == 0
     fixed = r._repair(*r._rollout(u))
     m = evaluate(s, *fixed)
     assert m.feasible and m.relative_violations.boundary <= 1e-9
     assert np.abs(fixed[1] - u.reshape(fixed[1].shape)).max() <= 0.05 * s.u_max  # a small change
+
+
+def test_a_long_horizon_cold_start_begins_from_the_coarse_plan():
+    full = sample("pro-10", 1).model_dump()
+    s = Scenario.model_validate({**full, "agents": full["agents"][:4]})
+    r = refine(s)
+    assert r.status == SolverStatus.CONVERGED and r.metrics.feasible
+    assert r.history[0].osqp_status.startswith("coarse start: T=20")
+    assert r.osqp_iterations == sum(h.osqp_iterations for h in r.history)
+    # Short horizons (T // coarse_factor below coarse_min_steps) start as before.
+    assert not refine(sample("di2d-10", 1)).history[0].osqp_status.startswith("coarse")
 
 
 def test_osqp_subproblem_matches_cvxpy_clarabel():
