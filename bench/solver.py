@@ -32,6 +32,8 @@ def stats(values) -> dict:
 def run_family(family: str, n: int, baseline_n: int, seed0: int, check_n: int = 0,
                solvers: tuple[str, ...] = ("OSQP",)) -> dict:
     ours, base = [], {solver: [] for solver in solvers}
+    # Ours on every instance first, then each baseline on its instances: each solver runs in its own loop, so
+    # neither pays for the other's cache footprint (interleaved, our 5-10 ms solves slowed by about a third).
     for k in range(max(n, check_n)):
         s = sample(family, seed0 + k)
         t0 = time.perf_counter()
@@ -50,10 +52,9 @@ def run_family(family: str, n: int, baseline_n: int, seed0: int, check_n: int = 
                 "feasible": r.metrics.feasible,
             }
         )
-        if k >= n:
-            continue  # beyond n: feasibility check only, kept out of the timing statistics
-        for solver in solvers if k < baseline_n else ():
-            b = cvxpy_scp(s, solver=solver)
+    for solver in solvers:
+        for k in range(min(baseline_n, n)):
+            b = cvxpy_scp(sample(family, seed0 + k), solver=solver)
             base[solver].append(
                 {"seed": seed0 + k, "wall_s": b.wall_s, "iterations": b.iterations, "fuel": b.fuel,
                  "feasible": b.feasible, "max_rel_violation": b.max_relative_violation}

@@ -13,8 +13,8 @@ ball, so a subproblem solution with zero slack is feasible for the true problem.
 penalties (weight M), so an infeasible linearization still yields a step.
 
 Phases:
-0. The vertex of the initial iterate (see finishing, below): certified optimal for every agent's collision-free
-   LP and clear of every keep-out zone, it is the global optimum and is returned with no QP at all.
+0. Warm start only: the vertex of the given iterate (see finishing, below). Certified optimal for every agent's
+   collision-free LP and clear of every keep-out zone, it is the global optimum and is returned with no QP.
 1. Cold start only: the straight line is first replaced by the collision-free optimum (one loose QP), a far
    better linearization point than lines that cross each other.
 2. SCP loop at a loose OSQP tolerance: relinearize, recentre the proximal terms (positions in collision
@@ -115,7 +115,7 @@ class RefinerSettings:
     convex_init: bool = True  # cold starts begin from the collision-free optimum of the straight line ...
     coarse_factor: int = 5  # ... or, for long horizons, from the plan on a grid this many times coarser
     coarse_min_steps: int = 10  # ... when that grid still has this many steps
-    certify_start: bool = True  # first try the vertex of the initial iterate: certified optimal and clear, it is final
+    certify_start: bool = True  # first try the vertex of a given start: certified optimal and clear, it is final
     trust_radius: float = 1.0  # loop trust region, in units of the smallest required distance
     candidate_buffer: float = 0.5  # pairs closer than (1 + buffer) * d in the initial iterate get rows
     deep_fraction: float = 0.5  # centres closer than this * d: the normal is taken across the motion
@@ -578,7 +578,7 @@ class Refiner:
         self._setups = 0
         self._y = None
         self._margin = cfg.collision_margin
-        if cfg.certify_start:
+        if cfg.certify_start and warm:  # (the straight line's burns at every step are a vertex by chance only)
             vertex, certified = self._vertex(z)
             if certified and (start := self._scored(vertex))[2].feasible:
                 # Each agent's collision-free LP is solved exactly, and the plan is clear of everything: no
@@ -851,20 +851,18 @@ class Refiner:
 
     def _relinearize(self, z: np.ndarray, final: bool = False, rho: np.ndarray | None = None) -> None:
         """Re-linearize the collision rows at z and recentre the proximal term; rho: new proximal weights
-        (the diagonal of P) from now on, else the current ones."""
+        (the diagonal of P) from now on, else the current ones. P and A change in one update: each matrix
+        update refactors the KKT system."""
+        kwargs = {}
         coll_vals, coll_lo = self._collision_values(z)
+        if self._k_rows:
+            kwargs.update(Ax=coll_vals, Ax_idx=self._coll_pos.astype(np.int64))
+        if rho is not None and not np.array_equal(rho, self._rho_now):
+            kwargs["Px"] = self._rho_now = rho
         lo, hi = self._bounds(z, coll_lo, final)
-        if rho is not None and not np.array_equal(rho, self._rho_now):  # a P update refactors: only when it changes
-            self._qp.update(Px=rho)
-            self._rho_now = rho
-        rho = self._rho_now
         # l and u travel together: OSQP validates l <= u in its scaled units, where an equality row
         # updated on one side only can fail by rounding (and then the whole update is dropped).
-        kwargs = {"q": self._q_lin - rho * z, "l": lo, "u": hi}
-        if self._k_rows:
-            kwargs["Ax"] = coll_vals
-            kwargs["Ax_idx"] = self._coll_pos.astype(np.int64)
-        self._qp.update(**kwargs)
+        self._qp.update(q=self._q_lin - self._rho_now * z, l=lo, u=hi, **kwargs)
 
     def _final_rho(self) -> np.ndarray:
         """Proximal weights of the final phase: light on states and slacks, prox_final_control (after a loop) or
