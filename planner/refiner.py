@@ -51,7 +51,7 @@ The best finished candidate is returned: feasible with least fuel, else least vi
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from enum import StrEnum
 from functools import lru_cache
 from itertools import combinations
@@ -880,7 +880,9 @@ class Refiner:
             return None
         # A copy keeps the cached starts, goals and obstacle centres, which do not depend on horizon or dt.
         coarse = s.model_copy(update={"horizon": s.horizon // f, "dt": s.dt * f})
-        result = Refiner(coarse, self.settings).refine()  # itself coarse-started where its horizon allows
+        limit = self.settings.time_limit_s  # the coarse solve gets half of it; the fine clock started before it
+        settings = replace(self.settings, time_limit_s=None if limit is None else limit / 2)
+        result = Refiner(coarse, settings).refine()  # itself coarse-started where its horizon allows
         self._setups += result.setups
         return result if result.metrics.feasible else None
 
