@@ -39,10 +39,12 @@ NOTES = {
     "the current refiner (the first 320 by the one before it), seeds 1000 on, disjoint from the test split); "
     "pro-10-paper (the paper's architecture "
     "on the same data); pro-10-per-agent (ours, one network shared by the deputies, trained on pro-1 data: it "
-    "plans each deputy's own transfer and ignores the others, so its plans collide). The cold start's first "
-    "step is itself the collision-free optimum (the independent transfers), so a guess helps only where it "
-    "anticipates the avoidance. The pro-10 data is 1959 instances against the paper's 30k: a cold solve takes "
-    "about 3 s on this 2-core machine, so 30k would take about 12 hours with both cores.",
+    "plans each deputy's own transfer and ignores the others, so its plans collide). The refiner's pro-10 cold "
+    "start begins with the same scenario on a 5x coarser grid, which reaches better local optima than the cold "
+    "start that made the ground truth (the collision-free optimum): the cold fuel below is lower than the "
+    "ground truth's, and a network trained on that ground truth starts the refiner in a worse basin. The pro-10 "
+    "data is 1959 instances against the paper's 30k: a cold solve took about 3 s on this 2-core machine when "
+    "the data was made (now about 1 s), so 30k would take about 12 hours with both cores (now about 4.5).",
 }
 # Families whose cold solves cost minutes: the cold side of the hybrid table is the datagen record.
 COLD_RECORDED: tuple[str, ...] = ()  # e.g. ("pro-10",) when its cold solves are too slow to repeat
@@ -434,7 +436,8 @@ def build(out: str | Path = "reports/paper.md", model_dir: str | Path = "models"
             w(f"Speed-up of the network ({default[0].name}, one sample) over the cold-start refiner's median time "
               f"({_fmt(c['time_median_s'] * 1e3)} ms on this machine): **{speed:,.0f}x**.\n")
             w(f"Hybrid, first {k} test instances, refine from the network guess (`{default[0].name}`) vs cold start "
-              "(straight line, then the collision-free optimum when there is anything to avoid):\n")
+              "(straight line; when there is anything to avoid, then the collision-free optimum, or for long "
+              "horizons the plan solved on a 5x coarser grid):\n")
             if rec is not None:
                 w("(Cold start: the datagen record of the same instances, solved by the same refiner code under "
                   "this machine's load at datagen time; not re-solved here because each cold solve takes minutes.)\n")
