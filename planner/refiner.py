@@ -479,9 +479,10 @@ class Refiner:
         self._setups += 1
 
     def _solve(self):
-        """One OSQP solve; its duals are kept for a later setup (`_dual_carry`)."""
+        """One OSQP solve, counted; its duals are kept for a later setup (`_dual_carry`)."""
         res = self._qp.solve(raise_error=False)
         self._y = res.y if res.y is not None and np.all(np.isfinite(res.y)) else None
+        self._osqp_total += res.info.iter
         return res
 
     def _row_index(self) -> dict:
@@ -575,7 +576,7 @@ class Refiner:
         elif controls is None:
             controls = controls_from_states(self.scenario, states)
         z = self._to_z(np.asarray(states, float), np.asarray(controls, float))
-        self._setups = 0
+        self._setups, self._osqp_total, self._history = 0, 0, []
         self._y = None
         self._margin = cfg.collision_margin
         if cfg.certify_start and warm:  # (the straight line's burns at every step are a vertex by chance only)
@@ -583,54 +584,57 @@ class Refiner:
             if certified and (start := self._scored(vertex))[2].feasible:
                 # Each agent's collision-free LP is solved exactly, and the plan is clear of everything: no
                 # constraint left out binds, so this is the global optimum and no QP is needed. A good network
-                # guess often is one (pro-1: 30 of 30 guesses).
+                # guess often is one (pro-1: 40 of 40 guesses).
                 message = "the initial iterate's vertex is the certified optimum"
-                return self._result(SolverStatus.CONVERGED, message, [start], [], 0, t_start, 0.0, 0.0, warm)
-        osqp_total = 0
-        history: list[IterationRecord] = []
-        has_geometry = self.scenario.n_agents > 1 or self.scenario.n_obstacles > 0
-        coarse = self._coarse_start() if not warm and has_geometry else None
+                return self._result(SolverStatus.CONVERGED, message, [start], t_start, 0.0, 0.0, warm)
+        if not warm and (self.scenario.n_agents > 1 or self.scenario.n_obstacles > 0):
+            z = self._cold_start(z)
+        z = self._start_pattern(z)
+        t_setup = time.perf_counter() - t_start
+        status, message, z = self._loop(z, t_start)
+        candidates = self._final_phase(z, warm) if status != SolverStatus.ERROR else [self._candidate(z)]
+        t_solve = time.perf_counter() - t_start - t_setup
+        return self._result(status, message, candidates, t_start, t_setup, t_solve, warm)
+
+    def _cold_start(self, z: np.ndarray) -> np.ndarray:
+        """A better first linearization point than the straight line (core variables of z)."""
+        cfg = self.settings
+        coarse = self._coarse_start()
         if coarse is not None:
-            # Cold start of a long horizon: the same scenario solved on a coarser grid. Its controls, held over
-            # each coarse step, are an exact plan on this grid and a near-optimal start (pro-10, 12 seeds: about
-            # 0.6x the time of the start below, fuel 0.99x).
-            z = self._to_z(*self._rollout(np.repeat(coarse.controls, cfg.coarse_factor, axis=1).reshape(self.lay.n, -1)))
-            osqp_total += coarse.osqp_iterations
-            history.append(IterationRecord(0, coarse.metrics.fuel, float("nan"), float("nan"), coarse.osqp_iterations,
-                                           f"coarse start: T={coarse.controls.shape[1]}, {coarse.iterations} "
-                                           f"iterations, {coarse.status.value}"))
-        elif not warm and cfg.convex_init and has_geometry:
-            # Cold start: the straight line is first improved to the collision-free optimum (one loose QP),
-            # a far better linearization point than lines that cross each other.
+            # Long horizon: the same scenario solved on a coarser grid. Its controls, held over each coarse
+            # step, are an exact plan on this grid and a near-optimal start (pro-10, 12 seeds: about 0.6x the
+            # time of the start below, fuel 0.99x).
+            u = np.repeat(coarse.controls, cfg.coarse_factor, axis=1).reshape(self.lay.n, -1)
+            self._osqp_total += coarse.osqp_iterations
+            self._history.append(IterationRecord(0, coarse.metrics.fuel, float("nan"), float("nan"),
+                                                 coarse.osqp_iterations,
+                                                 f"coarse start: T={coarse.controls.shape[1]}, {coarse.iterations} "
+                                                 f"iterations, {coarse.status.value}"))
+            return self._to_z(*self._rollout(u))
+        if cfg.convex_init:
+            # The collision-free optimum (one loose QP): lines that cross each other linearize badly.
             self._pairs = self._obs = np.zeros((0, 3), dtype=int)
             self._setup(z)
             res = self._solve()
-            osqp_total += res.info.iter
             if res.x is not None and np.all(np.isfinite(res.x)):
-                z = res.x[: self.lay.n_core]
-        z = self._start_pattern(z)
-        t_setup = time.perf_counter() - t_start
+                return res.x[: self.lay.n_core]
+        return z
 
-        status = SolverStatus.CONVERGED
-        message = ""
+    def _loop(self, z: np.ndarray, t_start: float) -> tuple[SolverStatus, str, np.ndarray]:
+        """The SCP loop at the loose tolerance (no loop without collision rows): (status, message, last iterate)."""
+        cfg = self.settings
         fuel_prev = np.inf
         stuck = 0  # consecutive loop iterations that moved less than step_tol / 10
-        # Without collision rows the problem is convex: the final solve alone is exact.
         for it in range(1, cfg.max_iterations + 1 if self._k_rows else 1):
             if cfg.time_limit_s is not None and time.perf_counter() - t_start > cfg.time_limit_s:
-                status, message = SolverStatus.TIME_LIMIT, f"stopped after {cfg.time_limit_s} s"
-                break
+                return SolverStatus.TIME_LIMIT, f"stopped after {cfg.time_limit_s} s", z
             res = self._solve()
-            osqp_total += res.info.iter
             if res.x is None or not np.all(np.isfinite(res.x)):
-                status, message = SolverStatus.ERROR, f"OSQP returned no solution ({res.info.status})"
-                break
-            z_new = res.x
-            step = float(np.abs(self._positions(z_new) - self._positions(z)).max())
-            fuel = self._fuel(z_new)
-            slack = self._max_slack(z_new)
-            history.append(IterationRecord(it, fuel, slack, step, res.info.iter, res.info.status))
-            z = z_new
+                return SolverStatus.ERROR, f"OSQP returned no solution ({res.info.status})", z
+            step = float(np.abs(self._positions(res.x) - self._positions(z)).max())
+            z = res.x
+            fuel, slack = self._fuel(z), self._max_slack(z)
+            self._history.append(IterationRecord(it, fuel, slack, step, res.info.iter, res.info.status))
             converged = slack <= cfg.slack_tol and (
                 step <= cfg.step_tol or abs(fuel - fuel_prev) <= cfg.fuel_tol * max(abs(fuel), 1e-12)
             )
@@ -640,87 +644,80 @@ class Refiner:
             stuck = stuck + 1 if step <= 0.1 * cfg.step_tol else 0
             z, grown = self._grow_if_close(z)  # pairs that came close outside the pattern force a new setup
             if not grown:
-                if converged or stuck >= cfg.stuck_iterations:
-                    if not converged:
-                        message = f"SCP loop stalled at slack {slack:.2g}; the final phase took over"
-                    break
+                if converged:
+                    return SolverStatus.CONVERGED, "", z
+                if stuck >= cfg.stuck_iterations:
+                    return SolverStatus.CONVERGED, f"SCP loop stalled at slack {slack:.2g}; the final phase took over", z
                 self._relinearize(z)
             if it == cfg.stall_iterations:
                 # ADMM jitter at the loose tolerance keeps this loop from settling: tighten it.
                 self._qp.update_settings(eps_abs=cfg.eps_stalled, eps_rel=cfg.eps_stalled)
-        else:
-            if self._k_rows:
-                status = SolverStatus.MAX_ITERATIONS
+        return (SolverStatus.MAX_ITERATIONS if self._k_rows else SolverStatus.CONVERGED), "", z
 
-        if status != SolverStatus.ERROR:
-            # Final phase: proximal-point solves with a light proximal term on the controls, a tighter
-            # tolerance and polishing, until a polished solution stops moving. A polished solution is exact
-            # for its QP; its fixed point is the optimum of the convex problem (the LP optimum when there are
-            # no collision rows).
-            # extra: vertex plans, which never steer the stopping rules. A convex cold start's straight line is
-            # no candidate: the final solves start from it.
-            candidates = [self._candidate(z)] if self._k_rows or warm else []
-            extra = []
-            final_eps = cfg.final_eps if self._k_rows else cfg.convex_final_eps
-            grown = True  # the final weights go in at the first solve and after every new setup
-            for eps in final_eps:
-                # Polishing costs a factorization; a loose first convex solve only shows the vertex its support.
-                self._qp.update_settings(eps_abs=eps, eps_rel=eps, polishing=eps < 1e-3)
-                self._relinearize(z, final=True, rho=self._final_rho() if grown else None)
-                res = self._solve()
-                osqp_total += res.info.iter
-                if res.x is None or not np.all(np.isfinite(res.x)):
-                    break
-                step = float(np.abs(res.x[self._w_cols] - z[self._w_cols]).max())
-                z = res.x
-                # Free of the trust region, a pair outside the pattern can come close: give it rows too.
-                z, grown = self._grow_if_close(z)
-                history.append(
-                    IterationRecord(len(history) + 1, self._fuel(z), self._max_slack(z), step, res.info.iter,
-                                    f"{res.info.status} (final, polish {res.info.status_polish})")
-                )
-                if not self._k_rows:
-                    vertex, certified = self._vertex(z)
-                    if vertex is not None:
-                        extra.append(self._scored(vertex))
-                        if certified and extra[-1][2].feasible:
-                            break  # the LP optimum, certified by its multipliers: no other candidate can beat it
-                candidates.append(self._candidate(z))
-                if grown:
-                    continue  # the new rows have not been solved with yet
-                if res.info.status_polish == 1 and (
-                    step <= cfg.final_step_tol * self.scaling.w_max or (self._k_rows and cfg.accept_polished)
-                ):
-                    break
-                prev, last = candidates[-2][2] if len(candidates) > 1 else None, candidates[-1][2]
-                fuel_tol = cfg.final_fuel_tol if self._k_rows else cfg.convex_fuel_tol
-                if prev and prev.feasible and last.feasible and abs(prev.fuel - last.fuel) <= fuel_tol * last.fuel:
-                    break  # a feasible plan whose fuel has stopped moving is final
-            if self._k_rows:
-                vertex, _ = self._vertex(z)
+    def _final_phase(self, z: np.ndarray, warm: bool) -> list:
+        """Proximal-point solves with a light proximal term on the controls, a tighter tolerance and polishing,
+        until a solution stops moving or the fuel of consecutive feasible plans settles; its fixed point is the
+        optimum of the convex problem (the LP optimum without collision rows). Returns the finished
+        candidates (states, controls, metrics)."""
+        cfg = self.settings
+        # extra: vertex plans, which never steer the stopping rules. A convex cold start's straight line is no
+        # candidate: the final solves start from it.
+        candidates = [self._candidate(z)] if self._k_rows or warm else []
+        extra = []
+        final_eps = cfg.final_eps if self._k_rows else cfg.convex_final_eps
+        grown = True  # the final weights go in at the first solve and after every new setup
+        for eps in final_eps:
+            # Polishing costs a factorization; a loose first convex solve only shows the vertex its support.
+            self._qp.update_settings(eps_abs=eps, eps_rel=eps, polishing=eps < 1e-3)
+            self._relinearize(z, final=True, rho=self._final_rho() if grown else None)
+            res = self._solve()
+            if res.x is None or not np.all(np.isfinite(res.x)):
+                break
+            step = float(np.abs(res.x[self._w_cols] - z[self._w_cols]).max())
+            # Free of the trust region, a pair outside the pattern can come close: give it rows too.
+            z, grown = self._grow_if_close(res.x)
+            self._history.append(IterationRecord(len(self._history) + 1, self._fuel(z), self._max_slack(z), step,
+                                                 res.info.iter,
+                                                 f"{res.info.status} (final, polish {res.info.status_polish})"))
+            if not self._k_rows:
+                vertex, certified = self._vertex(z)
                 if vertex is not None:
                     extra.append(self._scored(vertex))
-            candidates = candidates + extra or [self._candidate(z)]
-            if self._k_rows and not any(c[2].feasible for c in candidates):
-                # ADMM residuals exceeded the margin: one more solve about the best candidate, wider margin.
-                best = min(candidates, key=lambda c: c[2].relative_violations.max())
-                zb = np.concatenate([self._to_z(best[0], best[1]), np.zeros(self._k_rows)])
-                self._margin = 10 * cfg.collision_margin
-                self._qp.update_settings(eps_abs=cfg.eps_final, eps_rel=cfg.eps_final, polishing=True)
-                self._relinearize(zb, final=True)
-                res = self._solve()
-                osqp_total += res.info.iter
-                if res.x is not None and np.all(np.isfinite(res.x)):
-                    candidates.append(self._candidate(res.x))
-                    history.append(IterationRecord(len(history) + 1, self._fuel(res.x), self._max_slack(res.x), float("nan"),
-                                                   res.info.iter, f"{res.info.status} (repair, wider margin)"))
-        else:
-            candidates = [self._candidate(z)]
-        t_solve = time.perf_counter() - t_start - t_setup
-        return self._result(status, message, candidates, history, osqp_total, t_start, t_setup, t_solve, warm)
+                    if certified and extra[-1][2].feasible:
+                        break  # the LP optimum, certified by its multipliers: no other candidate can beat it
+            candidates.append(self._candidate(z))
+            if grown:
+                continue  # the new rows have not been solved with yet
+            if res.info.status_polish == 1 and (
+                step <= cfg.final_step_tol * self.scaling.w_max or (self._k_rows and cfg.accept_polished)
+            ):
+                break
+            prev, last = candidates[-2][2] if len(candidates) > 1 else None, candidates[-1][2]
+            fuel_tol = cfg.final_fuel_tol if self._k_rows else cfg.convex_fuel_tol
+            if prev and prev.feasible and last.feasible and abs(prev.fuel - last.fuel) <= fuel_tol * last.fuel:
+                break  # a feasible plan whose fuel has stopped moving is final
+        if self._k_rows:
+            vertex, _ = self._vertex(z)
+            if vertex is not None:
+                extra.append(self._scored(vertex))
+        candidates = candidates + extra or [self._candidate(z)]
+        if self._k_rows and not any(c[2].feasible for c in candidates):
+            # ADMM residuals exceeded the margin: one more solve about the best candidate, wider margin.
+            best = min(candidates, key=lambda c: c[2].relative_violations.max())
+            zb = np.concatenate([self._to_z(best[0], best[1]), np.zeros(self._k_rows)])
+            self._margin = 10 * cfg.collision_margin
+            self._qp.update_settings(eps_abs=cfg.eps_final, eps_rel=cfg.eps_final, polishing=True)
+            self._relinearize(zb, final=True)
+            res = self._solve()
+            if res.x is not None and np.all(np.isfinite(res.x)):
+                candidates.append(self._candidate(res.x))
+                self._history.append(IterationRecord(len(self._history) + 1, self._fuel(res.x),
+                                                     self._max_slack(res.x), float("nan"), res.info.iter,
+                                                     f"{res.info.status} (repair, wider margin)"))
+        return candidates
 
-    def _result(self, status: SolverStatus, message: str, candidates: list, history: list[IterationRecord],
-                osqp_total: int, t_start: float, t_setup: float, t_solve: float, warm: bool) -> RefineResult:
+    def _result(self, status: SolverStatus, message: str, candidates: list, t_start: float, t_setup: float,
+                t_solve: float, warm: bool) -> RefineResult:
         """The result of the best finished candidate: feasible and least fuel, else least violation."""
         final_states, final_controls, metrics = min(
             candidates, key=lambda c: (not c[2].feasible, c[2].fuel if c[2].feasible else c[2].relative_violations.max())
@@ -737,9 +734,9 @@ class Refiner:
             states=final_states,
             controls=final_controls,
             metrics=metrics,
-            iterations=len(history),
-            osqp_iterations=osqp_total,
-            history=history,
+            iterations=len(self._history),
+            osqp_iterations=self._osqp_total,
+            history=self._history,
             timings={"setup_s": t_setup, "solve_s": t_solve, "finish_s": total - t_setup - t_solve, "total_s": total},
             warm_started=warm,
             message=message,
@@ -750,7 +747,7 @@ class Refiner:
         """The convex subproblem linearized at (states, controls), with hard constraints and the proximal
         term nearly off, solved once by OSQP (polished). For cross-checks against a reference formulation.
         Returns (fuel, states, controls) of the QP solution; the candidate rows are in `pairs`/`obstacle_pairs`."""
-        self._setups = 0
+        self._setups, self._osqp_total, self._history = 0, 0, []
         self._y = None
         self._margin = self.settings.collision_margin
         z = self._to_z(np.asarray(states, float), np.asarray(controls, float))
