@@ -66,34 +66,48 @@ def cvxpy_subproblem(
     positions in `pairs` (K, 3: i, j, t) and `obstacles` (K, 3: i, m, t), with hard half-space rows.
     Returns (objective fuel, states, controls, cvxpy status)."""
     import cvxpy as cp
+    import scipy.sparse as sp
 
     a, b = discrete(scenario)
     n, t, nx, nu, d = scenario.n_agents, scenario.horizon, scenario.nx, scenario.nu, scenario.dim
-    x = [cp.Variable((t + 1, nx)) for _ in range(n)]
-    u = [cp.Variable((t, nu)) for _ in range(n)]
-    cons = []
-    for i in range(n):
-        cons += [x[i][0] == scenario.starts[i], x[i][t] == scenario.goals[i], cp.abs(u[i]) <= scenario.u_max]
-        cons += [x[i][1:].T == a @ x[i][:-1].T + b @ u[i].T]
+    # Vectorized: all agents' states stacked as rows (i, k) of one matrix, rows picked by selection matrices,
+    # so that cvxpy compiles a handful of expressions however many pairs there are.
+    x = cp.Variable((n * (t + 1), nx))  # row i * (T+1) + k: agent i at step k
+    u = cp.Variable((n * t, nu))  # row i * T + k
+    rows = np.arange(n * (t + 1)).reshape(n, t + 1)
+
+    def pick(idx: np.ndarray):
+        return sp.csr_matrix((np.ones(len(idx)), (np.arange(len(idx)), idx)), shape=(len(idx), n * (t + 1)))
+
+    cons = [
+        pick(rows[:, 0]) @ x == scenario.starts,
+        pick(rows[:, t]) @ x == scenario.goals,
+        cp.abs(u) <= scenario.u_max,
+        pick(rows[:, 1:].ravel()) @ x == pick(rows[:, :-1].ravel()) @ x @ a.T + u @ b.T,
+    ]
     prox_terms = []
-    req = scenario.agent_separation * (1 + margin)
-    for i, j, k in pairs:
-        diff = ref_states[i, k, :d] - ref_states[j, k, :d]
-        nrm = diff / max(np.linalg.norm(diff), 1e-12)
-        cons.append(nrm @ (x[i][k, :d] - x[j][k, :d]) >= req)
-        prox_terms += [cp.sum_squares(x[i][k, :d] - ref_states[i, k, :d]), cp.sum_squares(x[j][k, :d] - ref_states[j, k, :d])]
-    for i, m, k in obstacles:
-        c = scenario.obstacle_centers[m]
-        diff = ref_states[i, k, :d] - c
-        nrm = diff / max(np.linalg.norm(diff), 1e-12)
-        cons.append(nrm @ (x[i][k, :d] - c) >= scenario.obstacle_separation[m] * (1 + margin))
-        prox_terms.append(cp.sum_squares(x[i][k, :d] - ref_states[i, k, :d]))
-    fuel = scenario.dt * sum(cp.sum(cp.abs(ui)) for ui in u)
+    for kind, arr in (("pair", pairs), ("obstacle", obstacles)):
+        if len(arr) == 0:
+            continue
+        i, j, k = np.asarray(arr, dtype=int).T
+        p_i = ref_states[i, k, :d]
+        other = ref_states[j, k, :d] if kind == "pair" else scenario.obstacle_centers[j]
+        nrm = (p_i - other) / np.maximum(np.linalg.norm(p_i - other, axis=1, keepdims=True), 1e-12)
+        xi = pick(rows[i, k]) @ x[:, :d]
+        if kind == "pair":
+            xj = pick(rows[j, k]) @ x[:, :d]
+            cons.append(cp.sum(cp.multiply(nrm, xi - xj), axis=1) >= scenario.agent_separation * (1 + margin))
+            prox_terms += [cp.sum_squares(xi - p_i), cp.sum_squares(xj - ref_states[j, k, :d])]
+        else:
+            need = scenario.obstacle_separation[j] * (1 + margin) + np.einsum("kd,kd->k", nrm, other)
+            cons.append(cp.sum(cp.multiply(nrm, xi), axis=1) >= need)
+            prox_terms.append(cp.sum_squares(xi - p_i))
+    fuel = scenario.dt * cp.sum(cp.abs(u))
     obj = fuel + (prox / 2) * sum(prox_terms) if prox_terms and prox > 0 else fuel
     prob = cp.Problem(cp.Minimize(obj), cons)
     prob.solve(solver=solver)
-    states = np.stack([xi.value for xi in x]) if x[0].value is not None else None
-    controls = np.stack([ui.value for ui in u]) if u[0].value is not None else None
+    states = x.value.reshape(n, t + 1, nx) if x.value is not None else None
+    controls = u.value.reshape(n, t, nu) if u.value is not None else None
     return (float(fuel.value) if fuel.value is not None else np.nan), states, controls, prob.status
 
 
