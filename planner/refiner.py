@@ -490,6 +490,14 @@ class Refiner:
         keys = [("p", *p) for p in self._pairs.tolist()] + [("o", *o) for o in self._obs.tolist()]
         return {key: n for n, key in enumerate(keys)}
 
+    def _carry_rows(self, old: np.ndarray, old_index: dict) -> np.ndarray:
+        """Per collision row of the current pattern, the value `old` had on the same pair in the pattern that
+        `old_index` (a `_row_index`) described; zero for pairs new to the pattern."""
+        src = np.array([old_index.get(key, -1) for key in self._row_index()], dtype=int)
+        out = np.zeros(src.size)
+        out[src >= 0] = old[src[src >= 0]]
+        return out
+
     def _dual_carry(self) -> tuple | None:
         """What a new setup needs to keep the duals of the last solve: (y, row index, trust-region columns)."""
         return None if self._y is None else (self._y, self._row_index(), self._tr_cols)
@@ -501,10 +509,8 @@ class Refiner:
         r0, k, k_old = self._core_rows, self._k_rows, len(old_index)
         y = np.zeros(n_rows)
         y[:r0] = y_old[:r0]
-        src = np.array([old_index.get(key, -1) for key in self._row_index()], dtype=int)
-        have = np.flatnonzero(src >= 0)
-        y[r0 + have] = y_old[r0 + src[have]]
-        y[r0 + k + have] = y_old[r0 + k_old + src[have]]
+        y[r0 : r0 + k] = self._carry_rows(y_old[r0 : r0 + k_old], old_index)
+        y[r0 + k : r0 + 2 * k] = self._carry_rows(y_old[r0 + k_old : r0 + 2 * k_old], old_index)
         tr_pos = {c: n for n, c in enumerate(old_tr.tolist())}
         src = np.array([tr_pos.get(c, -1) for c in self._tr_cols.tolist()], dtype=int)
         have = np.flatnonzero(src >= 0)
@@ -908,18 +914,13 @@ class Refiner:
 
     def _grow_pattern(self, z: np.ndarray, new_pairs: set, new_obs: set) -> np.ndarray:
         """Add candidate rows and set the QP up again, keeping the iterate (new slacks start at zero)."""
-        lay = self.lay
-        old_pairs, old_obs = self._pairs, self._obs
-        carry = self._dual_carry()
-        old_slack = z[lay.n_core :]
-        pairs = sorted({tuple(p) for p in old_pairs.tolist()} | new_pairs)
-        obs = sorted({tuple(o) for o in old_obs.tolist()} | new_obs)
-        keep = {tuple(p): s for p, s in zip(old_pairs.tolist(), old_slack[: len(old_pairs)], strict=True)}
-        keep_o = {tuple(o): s for o, s in zip(old_obs.tolist(), old_slack[len(old_pairs) :], strict=True)}
+        n_core = self.lay.n_core
+        carry, old_index = self._dual_carry(), self._row_index()
+        pairs = sorted({tuple(p) for p in self._pairs.tolist()} | new_pairs)
+        obs = sorted({tuple(o) for o in self._obs.tolist()} | new_obs)
         self._pairs = np.array(pairs, dtype=int).reshape(-1, 3)
         self._obs = np.array(obs, dtype=int).reshape(-1, 3)
-        slack = [keep.get(p, 0.0) for p in pairs] + [keep_o.get(o, 0.0) for o in obs]
-        z = np.concatenate([z[: lay.n_core], np.array(slack, dtype=float)])
+        z = np.concatenate([z[:n_core], self._carry_rows(z[n_core:], old_index)])
         self._setup(z, carry)
         return z
 
@@ -984,7 +985,7 @@ class Refiner:
                 u[i] = u_sat
                 u[i, best[0]] = best[1]
                 changed = True
-                optimal, primer = self._primer_optimal(g, u[i], s.u_max, tol, with_primer=True)
+                optimal, primer = self._primer(g, u[i], s.u_max, tol)
                 if optimal or primer is None:
                     break
                 coast = (np.abs(u[i]) <= tol) & ~sat
@@ -1020,14 +1021,19 @@ class Refiner:
         return None
 
     @staticmethod
-    def _primer_optimal(g: np.ndarray, u: np.ndarray, u_max: float, tol: float, with_primer: bool = False):
-        """Whether controls u (T*nu,) minimize sum |u| among controls with the same g u and |u| <= u_max
-        (g: (nx, T*nu)), by the primer-vector conditions with multipliers fitted on the unsaturated burns.
-        with_primer: return (optimal, primer vector (T*nu,) or None when there are no burns)."""
+    def _primer_optimal(g: np.ndarray, u: np.ndarray, u_max: float, tol: float) -> bool:
+        """Whether controls u (T*nu,) minimize sum |u| among controls with the same g u and |u| <= u_max."""
+        return Refiner._primer(g, u, u_max, tol)[0]
+
+    @staticmethod
+    def _primer(g: np.ndarray, u: np.ndarray, u_max: float, tol: float) -> tuple[bool, np.ndarray | None]:
+        """(optimal, primer vector (T*nu,) or None when there are no burns): the primer-vector conditions for
+        u to minimize sum |u| among controls with the same g u (g: (nx, T*nu)) and |u| <= u_max, with
+        multipliers fitted on the unsaturated burns."""
         sat = np.abs(u) >= u_max - tol
         burn = (np.abs(u) > tol) & ~sat
         if not burn.any():
-            return (False, None) if with_primer else False
+            return False, None
         lam, *_ = np.linalg.lstsq(g[:, burn].T, np.sign(u[burn]), rcond=None)
         primer = g.T @ lam
         coast = ~burn & ~sat
@@ -1036,7 +1042,7 @@ class Refiner:
             and np.all(np.abs(primer[coast]) <= 1 + 1e-9)
             and np.all(primer[sat] * np.sign(u[sat]) >= 1 - 1e-9)
         )
-        return (optimal, primer) if with_primer else optimal
+        return optimal, primer
 
 
 def refine(
