@@ -15,8 +15,11 @@ penalties (weight M), so an infeasible linearization still yields a step.
 Phases:
 0. Warm start only: the vertex of the given iterate (see finishing, below). Certified optimal for every agent's
    collision-free LP and clear of every keep-out zone, it is the global optimum and is returned with no QP.
-1. Cold start only: the straight line is first replaced by the collision-free optimum (one loose QP), a far
-   better linearization point than lines that cross each other.
+   A start whose vertex or finished plan is merely clear goes straight to the final phase (3): linearized
+   at a clear plan, the hard half-spaces admit it, so every final solve is feasible without a trust region.
+1. A better first linearization point. For long horizons: the same scenario solved on a coarser grid
+   (from the start's samples on that grid, for a warm start), its controls held over each coarse step. Else,
+   for a cold start: the collision-free optimum (one loose QP), far better than lines that cross each other.
 2. SCP loop at a loose OSQP tolerance: relinearize, recentre the proximal terms (positions in collision
    rows, controls) and the trust region, solve. Converged when the slacks are below slack_tol and either
    the largest position step is below step_tol or the relative fuel change is below fuel_tol; after
@@ -100,7 +103,7 @@ class RefinerSettings:
     accept_polished: bool = False  # with collision rows, let the first polished final solve end the phase
     step_tol: float = 1e-2  # largest position change (units of L) that counts as converged
     fuel_tol: float = 3e-3  # relative fuel change that counts as converged
-    slack_tol: float = 1e-3  # largest slack tolerated in the loop (ADMM accuracy there is eps_loose)
+    slack_tol: float = 3e-3  # largest slack tolerated in the loop: at eps_loose, ADMM's residuals alone leave 1-2e-3
     eps_loose: float = 1e-3  # OSQP tolerance during the SCP loop
     stall_iterations: int = 15  # a loop still running after this many iterations ...
     stuck_iterations: int = 3  # ... and one that moved less than step_tol / 10 this many times in a row ends
@@ -115,7 +118,9 @@ class RefinerSettings:
     convex_init: bool = True  # cold starts begin from the collision-free optimum of the straight line ...
     coarse_factor: int = 5  # ... or, for long horizons, from the plan on a grid this many times coarser
     coarse_min_steps: int = 10  # ... when that grid still has this many steps
+    warm_coarse: bool = True  # ... and so do long-horizon warm starts, from the start's samples on that grid
     certify_start: bool = True  # first try the vertex of a given start: certified optimal and clear, it is final
+    clear_start_final: bool = True  # ... and a start whose exact plan is clear goes straight to the final phase
     trust_radius: float = 1.0  # loop trust region, in units of the smallest required distance
     candidate_buffer: float = 0.5  # pairs closer than (1 + buffer) * d in the initial iterate get rows
     deep_fraction: float = 0.5  # centres closer than this * d: the normal is taken across the motion
@@ -585,31 +590,44 @@ class Refiner:
         self._setups, self._osqp_total, self._history = 0, 0, []
         self._y = None
         self._margin = cfg.collision_margin
-        if cfg.certify_start and warm:  # (the straight line's burns at every step are a vertex by chance only)
+        clear = None  # a warm start's exact plan, clear of every keep-out zone
+        if warm and cfg.certify_start:  # (the straight line's burns at every step are a vertex by chance only)
             vertex, certified = self._vertex(z)
-            if certified and (start := self._scored(vertex))[2].feasible:
-                # Each agent's collision-free LP is solved exactly, and the plan is clear of everything: no
-                # constraint left out binds, so this is the global optimum and no QP is needed. A good network
-                # guess often is one (pro-1: 40 of 40 guesses).
-                message = "the initial iterate's vertex is the certified optimum"
-                return self._result(SolverStatus.CONVERGED, message, [start], t_start, 0.0, 0.0, warm)
-        if not warm and (self.scenario.n_agents > 1 or self.scenario.n_obstacles > 0):
-            z = self._cold_start(z)
+            if vertex is not None and (plan := self._scored(vertex))[2].feasible:
+                if certified:
+                    # Each agent's collision-free LP is solved exactly, and the plan is clear of everything: no
+                    # constraint left out binds, so this is the global optimum and no QP is needed. A good
+                    # network guess often is one (pro-1: 40 of 40 guesses).
+                    message = "the initial iterate's vertex is the certified optimum"
+                    return self._result(SolverStatus.CONVERGED, message, [plan], t_start, 0.0, 0.0, warm)
+                clear = plan
+            if clear is None and (plan := self._candidate(z))[2].feasible:
+                clear = plan
+        if clear is not None and cfg.clear_start_final:
+            z = self._to_z(clear[0], clear[1])
+        elif self.scenario.n_agents > 1 or self.scenario.n_obstacles > 0:
+            z = self._first_iterate(z, np.asarray(states, float) if warm else None)
         z = self._start_pattern(z)
         t_setup = time.perf_counter() - t_start
-        status, message, z = self._loop(z, t_start)
+        if clear is not None and cfg.clear_start_final:
+            # Linearized at a clear plan, the final phase's hard half-spaces admit that plan, so every solve
+            # is feasible and no trust-region loop is needed (di2d-1: half of the network guesses).
+            status, message = SolverStatus.CONVERGED, "the start was clear: final phase only"
+        else:
+            status, message, z = self._loop(z, t_start)
         candidates = self._final_phase(z, warm) if status != SolverStatus.ERROR else [self._candidate(z)]
         t_solve = time.perf_counter() - t_start - t_setup
         return self._result(status, message, candidates, t_start, t_setup, t_solve, warm)
 
-    def _cold_start(self, z: np.ndarray) -> np.ndarray:
-        """A better first linearization point than the straight line (core variables of z)."""
+    def _first_iterate(self, z: np.ndarray, states: np.ndarray | None = None) -> np.ndarray:
+        """A better first linearization point than z (core variables): for long horizons the plan on a coarser
+        grid, refined from the samples of `states` (a warm start) when given; else, for a cold start, the
+        collision-free optimum."""
         cfg = self.settings
-        coarse = self._coarse_start()
+        coarse = self._coarse_start(states) if states is None or cfg.warm_coarse else None
         if coarse is not None:
-            # Long horizon: the same scenario solved on a coarser grid. Its controls, held over each coarse
-            # step, are an exact plan on this grid and a near-optimal start (pro-10, 12 seeds: about 0.6x the
-            # time of the start below, fuel 0.99x).
+            # Its controls, held over each coarse step, are an exact plan on this grid and a near-optimal start
+            # (pro-10, 12 cold seeds: about 0.6x the time of the collision-free start, fuel 0.99x).
             u = np.repeat(coarse.controls, cfg.coarse_factor, axis=1).reshape(self.lay.n, -1)
             self._osqp_total += coarse.osqp_iterations
             self._history.append(IterationRecord(0, coarse.metrics.fuel, float("nan"), float("nan"),
@@ -617,6 +635,8 @@ class Refiner:
                                                  f"coarse start: T={coarse.controls.shape[1]}, {coarse.iterations} "
                                                  f"iterations, {coarse.status.value}"))
             return self._to_z(*self._rollout(u))
+        if states is not None:
+            return z  # a warm start is a better point than the collision-free optimum
         if cfg.convex_init:
             # The collision-free optimum (one loose QP): lines that cross each other linearize badly.
             self._pairs = self._obs = np.zeros((0, 3), dtype=int)
@@ -875,7 +895,7 @@ class Refiner:
         rho[self._w_cols] = cfg.prox_final_control if self._k_rows else cfg.prox_convex_control
         return rho
 
-    def _coarse_start(self) -> RefineResult | None:
+    def _coarse_start(self, states: np.ndarray | None = None) -> RefineResult | None:
         """The scenario refined cold on a grid coarse_factor times coarser (same start, goal and u_max), when the
         horizon divides into at least coarse_min_steps such steps; None otherwise or when that plan failed."""
         f, s = self.settings.coarse_factor, self.scenario
@@ -885,7 +905,8 @@ class Refiner:
         coarse = s.model_copy(update={"horizon": s.horizon // f, "dt": s.dt * f})
         limit = self.settings.time_limit_s  # the coarse solve gets half of it; the fine clock started before it
         settings = replace(self.settings, time_limit_s=None if limit is None else limit / 2)
-        result = Refiner(coarse, settings).refine()  # itself coarse-started where its horizon allows
+        # itself coarse-started where its horizon allows
+        result = Refiner(coarse, settings).refine(None if states is None else states[:, ::f])
         self._setups += result.setups
         return result if result.metrics.feasible else None
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from planner.families import sample
+from planner.guess import interpolation
 from planner.metrics import evaluate
 from planner.reference import cvxpy_subproblem, lp_optimum
 from planner.refiner import Refiner, RefinerSettings, SolverStatus, refine
@@ -127,6 +128,30 @@ def test_a_long_horizon_cold_start_begins_from_the_coarse_plan():
     assert r.osqp_iterations == sum(h.osqp_iterations for h in r.history)
     # Short horizons (T // coarse_factor below coarse_min_steps) start as before.
     assert not refine(sample("di2d-10", 1)).history[0].osqp_status.startswith("coarse")
+
+
+def test_a_long_horizon_warm_start_is_refined_first_on_the_coarse_grid():
+    full = sample("pro-10", 1).model_dump()
+    s = Scenario.model_validate({**full, "agents": full["agents"][:4]})
+    cold = refine(s)
+    # (A clear start would go straight to the final phase; this checks the path of starts that are not.)
+    r = refine(s, cold.states, cold.controls, settings=RefinerSettings(clear_start_final=False))
+    assert r.warm_started and r.status == SolverStatus.CONVERGED and r.metrics.feasible
+    assert r.history[0].osqp_status.startswith("coarse start: T=20")
+    assert r.metrics.fuel <= cold.metrics.fuel * 1.005
+
+
+def test_a_clear_start_goes_straight_to_the_final_phase():
+    s = sample("di2d-1", 0)
+    cold = refine(s)
+    assert cold.metrics.min_obstacle_distance < s.obstacle_separation[0] * 1.01  # the obstacle binds
+    warm = refine(s, cold.states, cold.controls)
+    assert warm.message == "the start was clear: final phase only"
+    assert warm.history and all("final" in h.osqp_status for h in warm.history)  # no trust-region loop
+    assert warm.metrics.feasible and warm.metrics.fuel <= cold.metrics.fuel * (1 + 1e-4)
+    # The straight line crosses the obstacle: not clear, so the loop runs.
+    line = refine(s, *interpolation(s))
+    assert line.metrics.feasible and not all("final" in h.osqp_status for h in line.history)
 
 
 def test_osqp_subproblem_matches_cvxpy_clarabel():
