@@ -42,12 +42,14 @@ change of the unsaturated controls lands x(T) on the goal, and the states are ro
 dynamics. Collision rows carry a small relative margin so that these corrections rarely create overlap; where
 ADMM's residuals exceed it, the minimum-norm control change that moves the overlapping pairs apart (to first
 order, keeping x(T)) repairs the plan (`_repair`).
-Final-phase iterates also yield vertex candidates: saturated controls at the bound, the terminal condition
-solved exactly on a small subset of the largest other controls (`_vertex`), then, where the primer vector
-asks for burns outside that subset, re-solved with them (simplex-like pivots). ADMM leaves a tail of tiny burns
-and OSQP's polishing often fails on these degenerate LPs; the vertex removes the tail. Without collision rows
-a vertex whose primer vector meets the LP optimality conditions ends the final phase: it is the LP optimum,
-usually found from the first, loose solve.
+Final-phase iterates also yield vertex candidates (`_vertex`), per agent: saturated controls at the bound; the
+terminal condition and the obstacle half-spaces that are nearly tight, held tight, solved exactly on a small
+subset of the largest other controls; then, where the primer vector asks for burns outside that subset,
+re-solved with them (simplex-like pivots), and the tight set corrected by the half-spaces' multipliers and
+violations, with the normals re-taken at the vertex. ADMM leaves a tail of tiny burns and OSQP's polishing
+often fails on these degenerate LPs; the vertex removes the tail. A clear vertex whose multipliers meet the
+optimality conditions, with no two agents near each other, ends the final phase: without collision rows it is
+the LP optimum, usually found from the first, loose solve; with obstacles, a KKT point of the problem.
 The best finished candidate is returned: feasible with least fuel, else least violation.
 """
 
@@ -65,7 +67,7 @@ import scipy.sparse as sp
 
 from planner.dynamics import discrete, horizon_maps
 from planner.guess import controls_from_states, interpolation
-from planner.metrics import Metrics, evaluate, state_scale
+from planner.metrics import Metrics, evaluate, obstacle_distances, pair_distances, state_scale
 from planner.scenario import Scenario
 
 
@@ -113,6 +115,7 @@ class RefinerSettings:
     vertex_tol: float = 1e-6  # finishing: controls within this (relative to u_max) of 0 or the bound are at it
     vertex_support: int = 8  # ... and vertices on the this many largest other controls are tried
     vertex_pivots: int = 8  # ... then up to this many times, the burns the primer vector asks for are added
+    vertex_near: float = 0.05  # vertices: obstacle half-spaces and controls this close (relative) to tight are tight
     collision_margin: float = 1e-3  # relative margin added to required distances
     repair_limit: float = 1e-2  # finished plans that overlap by at most this (relative) are repaired (`_repair`)
     convex_init: bool = True  # cold starts begin from the collision-free optimum of the straight line ...
@@ -266,6 +269,7 @@ class Refiner:
         self.obs_c = scenario.obstacle_centers / self.scaling.length
         required = ([self.d_agent] if scenario.n_agents > 1 else []) + list(self.d_obs)
         self._d_min = float(min(required, default=1.0))
+        self._margin = self.settings.collision_margin  # relative margin on required distances (`_final_phase` widens it)
         self._build_core()
 
     # ---------- problem data ----------
@@ -595,10 +599,12 @@ class Refiner:
             vertex, certified = self._vertex(z)
             if vertex is not None and (plan := self._scored(vertex))[2].feasible:
                 if certified:
-                    # Each agent's collision-free LP is solved exactly, and the plan is clear of everything: no
-                    # constraint left out binds, so this is the global optimum and no QP is needed. A good
-                    # network guess often is one (pro-1: 40 of 40 guesses).
-                    message = "the initial iterate's vertex is the certified optimum"
+                    # Each agent's LP is solved exactly, the plan is clear of everything, and the multipliers
+                    # certify it: with no obstacle half-space held tight, no constraint left out binds, so this
+                    # is the global optimum; with some, a KKT point (what SCP converges to). No QP is needed.
+                    # A good network guess often is one (pro-1: 38 of 40 guesses, di2d-1: 23 of 40).
+                    message = ("the initial iterate's vertex is a certified KKT point (a local optimum)"
+                               if self._held_tight else "the initial iterate's vertex is the certified optimum")
                     return self._result(SolverStatus.CONVERGED, message, [plan], t_start, 0.0, 0.0, warm)
                 clear = plan
             if clear is None and (plan := self._candidate(z))[2].feasible:
@@ -692,6 +698,7 @@ class Refiner:
         extra = []
         final_eps = cfg.final_eps if self._k_rows else cfg.convex_final_eps
         grown = True  # the final weights go in at the first solve and after every new setup
+        vertex_of = None  # the iterate whose vertex was last tried
         for eps in final_eps:
             # Polishing costs a factorization; a loose first convex solve only shows the vertex its support.
             self._qp.update_settings(eps_abs=eps, eps_rel=eps, polishing=eps < 1e-3)
@@ -705,12 +712,15 @@ class Refiner:
             self._history.append(IterationRecord(len(self._history) + 1, self._fuel(z), self._max_slack(z), step,
                                                  res.info.iter,
                                                  f"{res.info.status} (final, polish {res.info.status_polish})"))
-            if not self._k_rows:
+            if self._may_certify(z):
                 vertex, certified = self._vertex(z)
+                vertex_of = z
                 if vertex is not None:
                     extra.append(self._scored(vertex))
                     if certified and extra[-1][2].feasible:
-                        break  # the LP optimum, certified by its multipliers: no other candidate can beat it
+                        # Certified by its multipliers: the LP optimum without collision rows (no candidate can
+                        # beat it), else a KKT point of the problem, the fixed point of these solves.
+                        break
             candidates.append(self._candidate(z))
             if grown:
                 continue  # the new rows have not been solved with yet
@@ -722,7 +732,7 @@ class Refiner:
             fuel_tol = cfg.final_fuel_tol if self._k_rows else cfg.convex_fuel_tol
             if prev and prev.feasible and last.feasible and abs(prev.fuel - last.fuel) <= fuel_tol * last.fuel:
                 break  # a feasible plan whose fuel has stopped moving is final
-        if self._k_rows:
+        if self._k_rows and vertex_of is not z:
             vertex, _ = self._vertex(z)
             if vertex is not None:
                 extra.append(self._scored(vertex))
@@ -972,50 +982,150 @@ class Refiner:
         return states, u.reshape(s.n_agents, s.horizon, s.nu)
 
     def _vertex(self, z: np.ndarray) -> tuple[tuple[np.ndarray, np.ndarray] | None, bool]:
-        """Each agent's controls moved to the best vertex near the QP iterate: saturated controls stay at the
-        bound, and on every subset of the vertex_support largest others as large as the rank of the terminal
-        condition x(T) = goal, that condition is solved exactly, keeping the admissible solution with least
-        fuel. When those controls contain the optimal support, this is the exact LP vertex that OSQP's
-        polishing often misses on these degenerate problems (ADMM leaves a tail of tiny burns). When they do
-        not, the primer vector points at the missing burns (coasts where it exceeds 1, as in a simplex
-        pivot): up to vertex_pivots times, those join the support and the search is repeated.
+        """Each agent's controls moved to the best vertex near iterate z (`_agent_vertex`), with the obstacle
+        half-spaces that are nearly tight in z held tight.
 
-        Returns (plan or None when nothing changed, certified). certified: for every agent, multipliers lam of
-        its terminal condition satisfy the LP's optimality conditions (the primer vector g_k . lam is
-        sign(u_k) on the burns, at most 1 in size where u_k = 0, at least 1 with u's sign where it is
-        saturated), so that without collision rows the plan is the LP optimum."""
-        s, cfg = self.scenario, self.settings
-        _, controls = self._from_z(z)
+        Returns (plan or None when nothing changed, certified). certified: every agent's vertex meets the
+        optimality conditions of its LP (terminal condition, |u| <= u_max, the tight obstacle half-spaces),
+        and no two agents come near each other. With no half-space tight, that is the collision-free optimum
+        (global, if the plan is clear); with some, it is a KKT point of the collision-avoiding problem, the
+        fixed point SCP converges to."""
+        s = self.scenario
+        states, controls = self._from_z(z)
         u = np.clip(controls, -s.u_max, s.u_max).reshape(s.n_agents, -1)  # (N, T*nu)
-        g = self._g / self.scaling.state[:, None]  # (nx, T*nu)
-        rhs = (s.goals - s.starts @ self._a_t.T) / self.scaling.state  # (N, nx)
-        tol = cfg.vertex_tol * s.u_max
         changed, certified = False, True
+        self._held_tight = False  # whether some agent's vertex holds an obstacle half-space tight
         for i in range(s.n_agents):
-            sat = np.abs(u[i]) >= s.u_max - tol
-            size = np.where(sat, 0.0, np.abs(u[i]))
-            support = np.argsort(-size)[: cfg.vertex_support]
-            support = support[size[support] > tol]
-            u_sat = np.where(sat, np.sign(u[i]) * s.u_max, 0.0)
-            rest = rhs[i] - g @ u_sat
-            optimal = False
-            for _ in range(cfg.vertex_pivots + 1):
-                best = self._best_subset(g, np.sort(support), rest, s.u_max) if support.size else None
-                if best is None:
-                    break
-                u[i] = u_sat
-                u[i, best[0]] = best[1]
-                changed = True
-                optimal, primer = self._primer(g, u[i], s.u_max, tol)
-                if optimal or primer is None:
-                    break
-                coast = (np.abs(u[i]) <= tol) & ~sat
-                enter = np.flatnonzero(coast & (np.abs(primer) > 1 + 1e-9))
-                if enter.size == 0:
-                    break
-                support = np.union1d(best[0], enter[np.argsort(-np.abs(primer[enter]))][:2])
+            new, optimal = self._agent_vertex(i, u[i], states[i, :, : s.dim])
+            if new is not None:
+                u[i], changed = new, True
             certified = certified and optimal
-        return (self._rollout(u) if changed else None), certified
+        plan = self._rollout(u) if changed else None
+        if certified and plan is not None:
+            # A pair that nearly touches may bind, and its multiplier couples two agents' LPs: no certificate.
+            certified = self._may_certify(self._to_z(*plan))
+        return plan, certified
+
+    def _may_certify(self, z: np.ndarray) -> bool:
+        """Whether a vertex of iterate z could be certified (`_vertex`): no two agents nearly touch."""
+        if self.scenario.n_agents == 1:
+            return True
+        sep = self.scenario.agent_separation / self.scaling.length
+        return bool(pair_distances(self._positions(z)).min() >= sep * (1 + self.settings.vertex_near))
+
+    def _agent_vertex(self, i: int, u: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray | None, bool]:
+        """Agent i's controls u (T*nu,) moved to the best vertex of its LP near them; pos (T+1, dim) are the
+        positions of the iterate. Rows held as equalities: the terminal condition x(T) = goal and the obstacle
+        half-spaces within vertex_near of tight in pos (normals at pos). Saturated controls stay at the bound;
+        on every subset of the vertex_support largest others (plus one per tight half-space) as large as the
+        rank of those rows, they are solved exactly, keeping the admissible solution with least fuel. When
+        those controls contain the optimal support, this is the exact LP vertex that OSQP's polishing often
+        misses on these degenerate problems (ADMM leaves a tail of tiny burns). When they do not, the primer
+        vector points at the missing burns (coasts where it exceeds 1, as in a simplex pivot): up to
+        vertex_pivots times, those join the support and the search is repeated. Then the active set is
+        corrected: a half-space whose multiplier is negative is released, a violated one is added, and the
+        normals are re-taken at the vertex (Newton steps on the tangency), a few rounds in all.
+
+        Returns (controls or None when no vertex was found, optimal): optimal when multipliers lam (free, on
+        the terminal rows) and mu >= 0 (on the half-spaces) make the primer vector g_k . lam + n_k . mu equal
+        sign(u_k) on the burns, at most 1 in size on the coasts, at least 1 with u's sign where saturated."""
+        s, cfg = self.scenario, self.settings
+        g = self._g / self.scaling.state[:, None]  # (nx, T*nu)
+        rhs = (s.goals[i] - s.starts[i] @ self._a_t.T) / self.scaling.state  # (nx,)
+        if not s.n_obstacles:
+            return self._lp_vertex(g, rhs, u, s.nx)[:2]
+        need = s.obstacle_separation * (1 + self._margin)  # (M,)
+        dist = obstacle_distances(s, pos[None])[0]  # (M, T+1)
+        inner = dist[:, 1:-1]
+        if np.any(inner < self.settings.deep_fraction * s.obstacle_separation[:, None]):
+            return None, False  # a path deep inside a keep-out zone has no meaningful tangent
+        active = {(int(m), int(t) + 1) for m, t in zip(*np.nonzero(inner < need[:, None] * (1 + cfg.vertex_near)),
+                                                      strict=True)}
+        found, optimal = None, False
+        for _ in range(6):
+            rows, rows_rhs = self._tangent_rows(i, sorted(active), pos)
+            e, e_rhs = np.vstack([g, rows]), np.concatenate([rhs, rows_rhs])
+            new, optimal, mu = self._lp_vertex(e, e_rhs, u if found is None else found, s.nx)
+            if new is None:
+                break
+            moved = found is None or np.abs(new - found).max() > 1e-12 * s.u_max
+            found = new
+            pos = self._rollout_agent(i, found)[:, : s.dim]
+            dist = obstacle_distances(s, pos[None])[0]
+            violated = {(int(m), int(t) + 1) for m, t in zip(*np.nonzero(dist[:, 1:-1] < need[:, None] * (1 - 1e-9)),
+                                                             strict=True)} - active
+            if violated:
+                active |= violated
+            elif mu is not None and mu.size and mu.min() < -1e-9:
+                active.discard(sorted(active)[int(np.argmin(mu))])
+            elif not active or not moved:
+                break  # no half-space held, or its normals are taken at the vertex itself: a fixed point
+        self._held_tight = self._held_tight or bool(active)
+        return found, optimal and found is not None
+
+    def _tangent_rows(self, i: int, active: list, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Agent i's obstacle half-spaces n . (p(t) - c_m) >= need_m for the (m, t) in active, as rows of
+        scaled controls: ((K, T*nu), (K,)); n is the unit normal at pos (T+1, dim)."""
+        s, nx, dim = self.scenario, self.scenario.nx, self.scenario.dim
+        if not active:
+            return np.zeros((0, s.horizon * s.nu)), np.zeros(0)
+        m, t = np.array(active).T
+        diff = pos[t] - s.obstacle_centers[m]
+        normal = diff / np.linalg.norm(diff, axis=1, keepdims=True)  # (K, dim)
+        idx = t[:, None] * nx + np.arange(dim)  # (K, dim) rows of the rollout maps
+        rows = np.einsum("kd,kdc->kc", normal, self._gamma[idx])
+        free = np.einsum("kd,kdc,c->k", normal, self._phi[idx], s.starts[i])  # the start's share of n . p(t)
+        need = s.obstacle_separation[m] * (1 + self._margin)
+        rhs = need + np.einsum("kd,kd->k", normal, s.obstacle_centers[m]) - free
+        return rows / self.scaling.length, rhs / self.scaling.length
+
+    def _rollout_agent(self, i: int, u: np.ndarray) -> np.ndarray:
+        """(T+1, nx) states of agent i under controls u (T*nu,)."""
+        return (self._phi @ self.scenario.starts[i] + self._gamma @ u).reshape(-1, self.scenario.nx)
+
+    def _lp_vertex(self, e: np.ndarray, rhs: np.ndarray, u: np.ndarray, n_free: int
+                   ) -> tuple[np.ndarray | None, bool, np.ndarray | None]:
+        """The vertex search of `_agent_vertex` for rows e u = rhs (e: (R, T*nu)), from controls u; the
+        multipliers of rows after the first n_free must be >= 0 for optimality. Returns (controls or None,
+        optimal, those multipliers or None)."""
+        s, cfg = self.scenario, self.settings
+        tol = cfg.vertex_tol * s.u_max
+        strict = self._lp_vertex_at(e, rhs, u, n_free, s.u_max - tol)
+        near = (np.abs(u) >= s.u_max * (1 - cfg.vertex_near)) & (np.abs(u) < s.u_max - tol)
+        if strict[1] or not near.any():
+            return strict
+        # Controls near the bound, taken at it: a guess or a loose ADMM iterate rarely saturates exactly.
+        loose = self._lp_vertex_at(e, rhs, u, n_free, s.u_max * (1 - cfg.vertex_near))
+        return loose if loose[1] or strict[0] is None else strict
+
+    def _lp_vertex_at(self, e: np.ndarray, rhs: np.ndarray, u: np.ndarray, n_free: int, bound: float
+                      ) -> tuple[np.ndarray | None, bool, np.ndarray | None]:
+        """`_lp_vertex` with the controls whose size is at least `bound` held saturated."""
+        s, cfg = self.scenario, self.settings
+        tol = cfg.vertex_tol * s.u_max
+        sat = np.abs(u) >= bound
+        size = np.where(sat, 0.0, np.abs(u))
+        support = np.argsort(-size)[: cfg.vertex_support + e.shape[0] - n_free]
+        support = support[size[support] > tol]
+        u_sat = np.where(sat, np.sign(u) * s.u_max, 0.0)
+        rest = rhs - e @ u_sat
+        found, optimal, mu = None, False, None
+        for _ in range(cfg.vertex_pivots + 1):
+            best = self._best_subset(e, np.sort(support), rest, s.u_max) if support.size else None
+            if best is None:
+                break
+            found = u_sat.copy()
+            found[best[0]] = best[1]
+            optimal, primer, lam = self._primer(e, found, s.u_max, tol, n_free)
+            mu = None if lam is None else lam[n_free:]
+            if optimal or primer is None:
+                break
+            coast = (np.abs(found) <= tol) & ~sat
+            enter = np.flatnonzero(coast & (np.abs(primer) > 1 + 1e-9))
+            if enter.size == 0:
+                break
+            support = np.union1d(best[0], enter[np.argsort(-np.abs(primer[enter]))][:2])
+        return found, optimal, mu
 
     @staticmethod
     def _best_subset(g: np.ndarray, support: np.ndarray, rest: np.ndarray, u_max: float) -> tuple[np.ndarray, np.ndarray] | None:
@@ -1047,23 +1157,27 @@ class Refiner:
         return Refiner._primer(g, u, u_max, tol)[0]
 
     @staticmethod
-    def _primer(g: np.ndarray, u: np.ndarray, u_max: float, tol: float) -> tuple[bool, np.ndarray | None]:
-        """(optimal, primer vector (T*nu,) or None when there are no burns): the primer-vector conditions for
-        u to minimize sum |u| among controls with the same g u (g: (nx, T*nu)) and |u| <= u_max, with
-        multipliers fitted on the unsaturated burns."""
+    def _primer(g: np.ndarray, u: np.ndarray, u_max: float, tol: float, n_free: int | None = None
+                ) -> tuple[bool, np.ndarray | None, np.ndarray | None]:
+        """(optimal, primer vector (T*nu,), multipliers (R,)), the last two None when there are no burns: the
+        primer-vector conditions for u to minimize sum |u| subject to g u = g u (g: (R, T*nu)) and |u| <= u_max,
+        with multipliers fitted on the unsaturated burns. Rows after the first n_free (all rows when None)
+        are inequalities g_r u >= held tight, whose multipliers must be >= 0."""
         sat = np.abs(u) >= u_max - tol
         burn = (np.abs(u) > tol) & ~sat
         if not burn.any():
-            return False, None
+            return False, None, None
         lam, *_ = np.linalg.lstsq(g[:, burn].T, np.sign(u[burn]), rcond=None)
         primer = g.T @ lam
         coast = ~burn & ~sat
+        n_free = g.shape[0] if n_free is None else n_free
         optimal = bool(
             np.abs(primer[burn] - np.sign(u[burn])).max() <= 1e-7
             and np.all(np.abs(primer[coast]) <= 1 + 1e-9)
             and np.all(primer[sat] * np.sign(u[sat]) >= 1 - 1e-9)
+            and np.all(lam[n_free:] >= -1e-9)
         )
-        return optimal, primer
+        return optimal, primer, lam
 
 
 def refine(

@@ -141,14 +141,27 @@ def test_a_long_horizon_warm_start_is_refined_first_on_the_coarse_grid():
     assert r.metrics.fuel <= cold.metrics.fuel * 1.005
 
 
-def test_a_clear_start_goes_straight_to_the_final_phase():
+def test_a_start_at_a_kkt_point_with_the_obstacle_binding_is_certified_without_a_qp():
     s = sample("di2d-1", 0)
     cold = refine(s)
     assert cold.metrics.min_obstacle_distance < s.obstacle_separation[0] * 1.01  # the obstacle binds
     warm = refine(s, cold.states, cold.controls)
+    assert warm.message.startswith("the initial iterate's vertex is a certified KKT point")
+    assert warm.osqp_iterations == 0 and warm.metrics.feasible
+    assert warm.metrics.fuel == pytest.approx(cold.metrics.fuel, rel=1e-6)
+
+
+def test_a_clear_start_goes_straight_to_the_final_phase():
+    s = sample("di2d-1", 0)
+    # A plan around an obstacle 30 % larger is clear here but touches nothing: no vertex of it is clear.
+    wide = s.model_dump()
+    wide["obstacles"][0]["radius"] *= 1.3
+    detour = refine(Scenario.model_validate(wide))
+    warm = refine(s, detour.states, detour.controls)
     assert warm.message == "the start was clear: final phase only"
     assert warm.history and all("final" in h.osqp_status for h in warm.history)  # no trust-region loop
-    assert warm.metrics.feasible and warm.metrics.fuel <= cold.metrics.fuel * (1 + 1e-4)
+    cold = refine(s)
+    assert warm.metrics.feasible and warm.metrics.fuel <= cold.metrics.fuel * (1 + 1e-3)
     # The straight line crosses the obstacle: not clear, so the loop runs.
     line = refine(s, *interpolation(s))
     assert line.metrics.feasible and not all("final" in h.osqp_status for h in line.history)
