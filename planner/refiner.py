@@ -250,6 +250,96 @@ def _subsets(k: int, r: int) -> np.ndarray:
     return out
 
 
+@dataclass(frozen=True)
+class _CorePattern:
+    """Sparsity of the rows that never change, for one problem shape: entries (rows, cols), the index of each
+    entry's value in [1, -1, -A_s (row-major), -B_s, B_s] (`source`), the row count, and the columns of the
+    controls w+- and of the terminal slacks."""
+
+    rows: np.ndarray
+    cols: np.ndarray
+    source: np.ndarray
+    n_rows: int
+    w_cols: np.ndarray
+    slack_cols: np.ndarray
+
+
+@lru_cache(maxsize=64)
+def _core_pattern(n: int, t: int, nx: int, nu: int, a_nonzero: bytes, b_nonzero: bytes) -> _CorePattern:
+    """The `_CorePattern` of n agents over t steps; a_nonzero, b_nonzero: the nonzero masks of A (nx, nx) and
+    B (nx, nu) as bytes (scaling never changes them)."""
+    lay = _Layout(n, t, nx, nu)
+    a_nz = np.frombuffer(a_nonzero, dtype=bool).reshape(nx, nx)
+    b_nz = np.frombuffer(b_nonzero, dtype=bool).reshape(nx, nu)
+    rows, cols, src = [], [], []
+    ii, tt, kk = np.meshgrid(np.arange(n), np.arange(t), np.arange(nx), indexing="ij")
+    k_flat = kk.ravel()
+    dyn_rows = (ii * t * nx + tt * nx + kk).ravel()
+    # x(t+1) - A x(t) - B (w+ - w-) = 0
+    rows.append(dyn_rows)
+    cols.append(lay.x(ii, tt + 1, kk).ravel())
+    src.append(np.zeros(dyn_rows.size, dtype=int))
+    for j in range(nx):
+        mask = a_nz[k_flat, j]
+        rows.append(dyn_rows[mask])
+        cols.append(lay.x(ii, tt, j).ravel()[mask])
+        src.append(2 + k_flat[mask] * nx + j)
+    for m in range(nu):
+        mask = b_nz[k_flat, m]
+        for offset, fn in ((2 + nx * nx, lay.wp), (2 + nx * nx + nx * nu, lay.wm)):
+            rows.append(dyn_rows[mask])
+            cols.append(fn(ii, tt, m).ravel()[mask])
+            src.append(offset + k_flat[mask] * nu + m)
+    r = n * t * nx
+    # boundary: x(0) = start, x(T) - s+ + s- = goal
+    i2, k2 = np.meshgrid(np.arange(n), np.arange(nx), indexing="ij")
+    b0 = r + (i2 * nx + k2).ravel()
+    rows.append(b0)
+    cols.append(lay.x(i2, 0, k2).ravel())
+    src.append(np.zeros(b0.size, dtype=int))
+    r += n * nx
+    bt = r + (i2 * nx + k2).ravel()
+    for c, v in ((lay.x(i2, t, k2), 0), (lay.sp(i2, k2), 1), (lay.sm(i2, k2), 0)):
+        rows.append(bt)
+        cols.append(c.ravel())
+        src.append(np.full(bt.size, v))
+    r += n * nx
+    # bounds: 0 <= w+- <= w_max, s+- >= 0
+    i3, t3, m3 = np.meshgrid(np.arange(n), np.arange(t), np.arange(nu), indexing="ij")
+    w_cols = np.concatenate([lay.wp(i3, t3, m3).ravel(), lay.wm(i3, t3, m3).ravel()])
+    slack_cols = np.concatenate([lay.sp(i2, k2).ravel(), lay.sm(i2, k2).ravel()])
+    bound_cols = np.concatenate([w_cols, slack_cols])
+    rows.append(r + np.arange(bound_cols.size))
+    cols.append(bound_cols)
+    src.append(np.zeros(bound_cols.size, dtype=int))
+    r += bound_cols.size
+    out = _CorePattern(np.concatenate(rows), np.concatenate(cols), np.concatenate(src), r, w_cols, slack_cols)
+    for a in (out.rows, out.cols, out.source, out.w_cols, out.slack_cols):
+        a.setflags(write=False)
+    return out
+
+
+def _csc_layout(rows: np.ndarray, cols: np.ndarray, n_rows: int, n_cols: int
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """CSC (indptr, indices, order) of the entries (rows, cols): the data of entry values v is v[order]."""
+    # Unique ids as data, so that the CSC order of every entry is known (explicit zeros survive).
+    ids = np.arange(rows.size, dtype=float) + 1.0
+    a = sp.csc_matrix((ids, (rows, cols)), shape=(n_rows, n_cols))
+    return a.indptr, a.indices, a.data.astype(np.int64) - 1
+
+
+@lru_cache(maxsize=64)
+def _core_csc(n: int, t: int, nx: int, nu: int, a_nonzero: bytes, b_nonzero: bytes
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`_csc_layout` of the `_core_pattern` of this shape, read-only."""
+    pattern = _core_pattern(n, t, nx, nu, a_nonzero, b_nonzero)
+    n_var = _Layout(n, t, nx, nu).n_core
+    out = _csc_layout(pattern.rows, pattern.cols, pattern.n_rows, n_var)
+    for a in out:
+        a.setflags(write=False)
+    return out
+
+
 class Refiner:
     """SCP refiner for one scenario. Build once; call `refine` with any initial iterate."""
 
@@ -275,77 +365,28 @@ class Refiner:
     # ---------- problem data ----------
 
     def _build_core(self) -> None:
-        """Rows that never change: dynamics, boundary, bounds; the linear fuel cost."""
+        """Rows that never change: dynamics, boundary, bounds; the linear fuel cost. The sparsity pattern is
+        shared by every scenario of the same shape (`_core_pattern`); only the values and bounds are its own."""
         s, lay = self.scenario, self.lay
         n, t, nx, nu = lay.n, lay.t, lay.nx, lay.nu
-        rows, cols, vals = [], [], []
-        r = 0
-        ii, tt, kk = np.meshgrid(np.arange(n), np.arange(t), np.arange(nx), indexing="ij")
-        dyn_rows = r + (ii * t * nx + tt * nx + kk).ravel()
-        # x(t+1) - A x(t) - B (w+ - w-) = 0
-        rows.append(dyn_rows)
-        cols.append(lay.x(ii, tt + 1, kk).ravel())
-        vals.append(np.ones(dyn_rows.size))
-        for j in range(nx):
-            coef = self.a_s[:, j]
-            mask = coef[kk.ravel()] != 0
-            rows.append(dyn_rows[mask])
-            cols.append(lay.x(ii, tt, j).ravel()[mask])
-            vals.append(-coef[kk.ravel()][mask])
-        for m in range(nu):
-            coef = self.b_s[:, m]
-            mask = coef[kk.ravel()] != 0
-            for sign, fn in ((-1.0, lay.wp), (1.0, lay.wm)):
-                rows.append(dyn_rows[mask])
-                cols.append(fn(ii, tt, m).ravel()[mask])
-                vals.append(sign * coef[kk.ravel()][mask])
-        r += n * t * nx
-        lo = [np.zeros(n * t * nx)]
-        hi = [np.zeros(n * t * nx)]
-        # boundary: x(0) = start, x(T) - s+ + s- = goal
-        i2, k2 = np.meshgrid(np.arange(n), np.arange(nx), indexing="ij")
+        self._shape = (n, t, nx, nu, (self.a_s != 0).tobytes(), (self.b_s != 0).tobytes())  # the pattern's key
+        pattern = _core_pattern(*self._shape)
+        # The values, by the pattern's `source` index into [1, -1, -A_s, -B_s, B_s].
+        table = np.concatenate([[1.0, -1.0], -self.a_s.ravel(), -self.b_s.ravel(), self.b_s.ravel()])
+        self._core = (pattern.rows, pattern.cols, table[pattern.source])
+        self._core_rows = pattern.n_rows
         start_s = (s.starts / self.scaling.state).ravel()
         goal_s = (s.goals / self.scaling.state).ravel()
-        b0 = r + (i2 * nx + k2).ravel()
-        rows.append(b0)
-        cols.append(lay.x(i2, 0, k2).ravel())
-        vals.append(np.ones(b0.size))
-        r += n * nx
-        bt = r + (i2 * nx + k2).ravel()
-        for c, v in ((lay.x(i2, t, k2), 1.0), (lay.sp(i2, k2), -1.0), (lay.sm(i2, k2), 1.0)):
-            rows.append(bt)
-            cols.append(c.ravel())
-            vals.append(np.full(bt.size, v))
-        r += n * nx
-        lo += [start_s, goal_s]
-        hi += [start_s, goal_s]
-        # bounds: 0 <= w+- <= 1, s+- >= 0
-        i3, t3, m3 = np.meshgrid(np.arange(n), np.arange(t), np.arange(nu), indexing="ij")
-        bound_cols = np.concatenate(
-            [lay.wp(i3, t3, m3).ravel(), lay.wm(i3, t3, m3).ravel(), lay.sp(i2, k2).ravel(), lay.sm(i2, k2).ravel()]
-        )
-        nb = bound_cols.size
-        rows.append(r + np.arange(nb))
-        cols.append(bound_cols)
-        vals.append(np.ones(nb))
-        r += nb
-        n_w = 2 * n * t * nu
-        lo.append(np.zeros(nb))
-        hi.append(np.concatenate([np.full(n_w, self.scaling.w_max), np.full(nb - n_w, np.inf)]))
-
-        self._core = (np.concatenate(rows), np.concatenate(cols), np.concatenate(vals))
-        self._core_rows = r
-        self._core_lo = np.concatenate(lo)
-        self._core_hi = np.concatenate(hi)
-
+        n_dyn, n_w, n_slack = n * t * nx, 2 * n * t * nu, 2 * n * nx
+        self._core_lo = np.concatenate([np.zeros(n_dyn), start_s, goal_s, np.zeros(n_w + n_slack)])
+        self._core_hi = np.concatenate([np.zeros(n_dyn), start_s, goal_s, np.full(n_w, self.scaling.w_max),
+                                        np.full(n_slack, np.inf)])
         q = np.zeros(lay.n_core)
-        w_cols = np.concatenate([lay.wp(i3, t3, m3).ravel(), lay.wm(i3, t3, m3).ravel()])
-        q[w_cols] = 1.0  # fuel in units of u_ref * dt
-        slack_cols = np.concatenate([lay.sp(i2, k2).ravel(), lay.sm(i2, k2).ravel()])
-        q[slack_cols] = self.settings.penalty
+        q[pattern.w_cols] = 1.0  # fuel in units of u_ref * dt
+        q[pattern.slack_cols] = self.settings.penalty
         self._q_core = q
-        self._w_cols = w_cols
-        self._term_slack_cols = slack_cols
+        self._w_cols = pattern.w_cols
+        self._term_slack_cols = pattern.slack_cols
 
     def _positions(self, z: np.ndarray) -> np.ndarray:
         """(N, T+1, dim) scaled positions in z."""
@@ -434,13 +475,11 @@ class Refiner:
         rows += [r0 + coll_r, r0 + k_rows + np.arange(k_rows), r0 + 2 * k_rows + np.arange(tr_cols.size)]
         cols += [coll_c, lay.n_core + np.arange(k_rows), tr_cols]
         vals += [np.ones(n_coll_entries), np.ones(k_rows), np.ones(tr_cols.size)]
-        all_r = np.concatenate(rows)
-        all_c = np.concatenate(cols)
         n_rows = r0 + 2 * k_rows + tr_cols.size
-        # Unique ids as data, so that the CSC order of every entry is known (explicit zeros survive).
-        ids = np.arange(all_r.size, dtype=float) + 1.0
-        a_csc = sp.csc_matrix((ids, (all_r, all_c)), shape=(n_rows, n_var))
-        order = a_csc.data.astype(np.int64) - 1  # CSC position -> entry id
+        if k_rows:
+            indptr, indices, order = _csc_layout(np.concatenate(rows), np.concatenate(cols), n_rows, n_var)
+        else:  # the core alone: its layout is shared by every scenario of this shape
+            indptr, indices, order = self._core_layout()
         position = np.empty_like(order)
         position[order] = np.arange(order.size)  # entry id -> CSC position
         self._coll_pos = position[self._core[0].size : self._core[0].size + n_coll_entries]
@@ -449,7 +488,7 @@ class Refiner:
         coll_vals, coll_lo = self._collision_values(z)
         data = np.concatenate(vals)
         data[self._core[0].size : self._core[0].size + n_coll_entries] = coll_vals
-        a_csc.data = data[order]
+        a_csc = sp.csc_matrix((data[order], indices, indptr), shape=(n_rows, n_var))
         self._hi = np.concatenate([self._core_hi, np.full(2 * k_rows, np.inf)])
         lo, hi = self._bounds(z, coll_lo, final=False)
         n_term = 2 * lay.n * lay.nx  # s+- bound rows close the core block
@@ -459,7 +498,7 @@ class Refiner:
         pos_cols = coll_c[coll_c < lay.n_core]
         rho[pos_cols] = self.settings.prox_weight
         self._rho = self._rho_now = rho
-        p = sp.diags(rho, format="csc")
+        p = sp.csc_matrix((rho, np.arange(n_var), np.arange(n_var + 1)), shape=(n_var, n_var))  # diagonal
         self._q_lin = np.concatenate([self._q_core, np.full(k_rows, self.settings.penalty)])
         self._qp = osqp.OSQP(algebra="builtin")  # named: the default probes (and fails to import) CUDA and MKL
         self._qp.setup(
@@ -486,6 +525,10 @@ class Refiner:
             self._qp.warm_start(x=z)
         self._y = None  # no solution of this QP yet
         self._setups += 1
+
+    def _core_layout(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`_csc_layout` of the core rows alone, cached with their pattern."""
+        return _core_csc(*self._shape)
 
     def _solve(self):
         """One OSQP solve, counted; its duals are kept for a later setup (`_dual_carry`)."""
