@@ -73,7 +73,9 @@ def cmd_solve(args: argparse.Namespace) -> None:
         from planner import guess as guess_mod
 
         g = guess_mod.guess(scenario, model_dir=args.models)
-        states, controls, source = g.states, g.controls, g.source
+        source = g.source
+        if g.source == "mlp":  # the straight-line fallback is a worse start than the refiner's own cold start
+            states, controls = g.states, g.controls
     elif args.init != "interpolation":
         init = Plan.from_dict(_read_json(args.init))
         if init.scenario.n_agents != scenario.n_agents or init.scenario.horizon != scenario.horizon:

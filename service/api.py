@@ -209,6 +209,12 @@ v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_api_key)], responses=
 ops = APIRouter()
 
 
+
+def _warm(options: dict, guess: dict) -> bool:
+    """Refine from the guess only when it is the network's: the straight-line fallback is a worse start than
+    the refiner's own cold start (the collision-free optimum, or a coarse-grid plan)."""
+    return bool(options["warm_start"]) and guess.get("source") == "mlp"
+
 @v1.post(
     "/plans",
     status_code=202,
@@ -227,8 +233,8 @@ async def create_plan(request: Request) -> Response:
         id=new_id(),
         scenario=scenario_doc,
         options=options,
-        init_states=guess["states"] if options["warm_start"] else None,
-        init_controls=guess["controls"] if options["warm_start"] else None,
+        init_states=guess["states"] if _warm(options, guess) else None,
+        init_controls=guess["controls"] if _warm(options, guess) else None,
         guess_ms=guess["latency_ms"],
     )
     row = svc.jobs.submit(job, jsonio.dumps(guess), jsonio.dumps(scenario_doc))
@@ -361,8 +367,8 @@ async def post_solve(request: Request) -> Response:
         id=new_id(),
         scenario=req.scenario.model_dump(mode="json"),
         options=options,
-        init_states=guess["states"] if options["warm_start"] else None,
-        init_controls=guess["controls"] if options["warm_start"] else None,
+        init_states=guess["states"] if _warm(options, guess) else None,
+        init_controls=guess["controls"] if _warm(options, guess) else None,
         guess_ms=guess["latency_ms"],
         persist=False,
     )

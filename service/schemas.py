@@ -42,7 +42,9 @@ class _Request(BaseModel):
 class PlanOptions(_Request):
     """How to refine. Defaults are resolved in the answer."""
 
-    warm_start: bool = Field(True, description="refine from the guess; false: from the straight line, for comparison")
+    warm_start: bool = Field(True, description="refine from the network's guess (when no model covers the scenario, the "
+                             "refiner's own cold start is used, and the answer's warm_started is false); false: "
+                             "the cold start, for comparison")
     max_iterations: int = Field(DEFAULT_MAX_ITERATIONS, ge=1, le=MAX_ITERATIONS_LIMIT, description="SCP iterations")
     timeout_s: float | None = Field(
         None, gt=0, allow_inf_nan=False,

@@ -105,6 +105,15 @@ async def test_warm_start_false_refines_from_the_straight_line(client):
     assert done["refined"]["solver"]["warm_started"] is False
 
 
+async def test_a_scenario_no_model_covers_is_refined_from_the_refiners_own_cold_start(client):
+    uncovered = {**small(2), "horizon": 12}  # the shipped di2d-1 model plans 10 steps
+    r = await client.post("/v1/plans", json={"scenario": uncovered, "options": {"warm_start": True}})
+    assert r.json()["guess"]["source"] == "interpolation"
+    done = await finished(client, r.json()["id"])
+    assert done["status"] == "succeeded" and done["refined"]["metrics"]["feasible"] is True
+    assert done["refined"]["solver"]["warm_started"] is False  # the straight line is no warm start
+
+
 async def test_long_poll_returns_when_the_wait_runs_out_and_cancel_stops_a_running_plan(client):
     r = await client.post("/v1/plans", json={"scenario": heavy(), "options": {"timeout_s": 60}})
     plan_id = r.json()["id"]
