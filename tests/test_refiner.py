@@ -149,6 +149,11 @@ def test_a_start_at_a_kkt_point_with_the_obstacle_binding_is_certified_without_a
     assert warm.message.startswith("the initial iterate's vertex is a certified KKT point")
     assert warm.osqp_iterations == 0 and warm.metrics.feasible
     assert warm.metrics.fuel == pytest.approx(cold.metrics.fuel, rel=1e-6)
+    # A KKT point of the LP linearized at itself is that convex LP's optimum: check against cvxpy/Clarabel.
+    rows = np.array([(0, 0, t) for t in range(1, s.horizon)])
+    ref_fuel, *_ = cvxpy_subproblem(s, warm.states, np.zeros((0, 3)), rows, prox=0.0,
+                                    margin=RefinerSettings().collision_margin)
+    assert warm.metrics.fuel == pytest.approx(ref_fuel, rel=1e-6)
 
 
 def test_a_clear_start_goes_straight_to_the_final_phase():

@@ -31,7 +31,7 @@ PAPER = {
               "time": "2000 samples: 0.99 s vs 1.7 h (~6000x)", "data": "n/a"},
     "pro-10": {"rmse": "failed", "fuel": "\"much higher\" than GT (no number)", "time": "n/a", "data": "30k"},
 }
-HYBRID_N = {"di2d-1": 100, "di2d-10": 40, "pro-1": 100, "pro-10": 10}
+HYBRID_N = {"di2d-1": 100, "di2d-10": 40, "pro-1": 100, "pro-10": 30}
 NOTES = {
     "pro-10": "Note: the pro-10 ground truth is the refiner's cold-start plan, a local optimum of a nonconvex "
     "problem, and different starts reach different local optima (a few percent apart in fuel). Three networks: "
