@@ -59,7 +59,6 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from enum import StrEnum
 from functools import lru_cache
-from itertools import combinations
 
 import numpy as np
 import osqp
@@ -67,8 +66,9 @@ import scipy.sparse as sp
 
 from planner.dynamics import discrete, horizon_maps
 from planner.guess import controls_from_states, interpolation
-from planner.metrics import Metrics, evaluate, obstacle_distances, pair_distances, state_scale
+from planner.metrics import Metrics, evaluate, pair_distances, state_scale
 from planner.scenario import Scenario
+from planner.vertex import VertexSearch
 
 
 class SolverStatus(StrEnum):
@@ -242,14 +242,6 @@ def _perpendicular(v: np.ndarray) -> np.ndarray:
     return out / np.linalg.norm(out, axis=1, keepdims=True)
 
 
-@lru_cache(maxsize=128)
-def _subsets(k: int, r: int) -> np.ndarray:
-    """(C(k, r), r) index array of the r-subsets of range(k)."""
-    out = np.array(list(combinations(range(k), r)), dtype=int).reshape(-1, r)
-    out.setflags(write=False)
-    return out
-
-
 @dataclass(frozen=True)
 class _CorePattern:
     """Sparsity of the rows that never change, for one problem shape: entries (rows, cols), the index of each
@@ -359,6 +351,8 @@ class Refiner:
         self.obs_c = scenario.obstacle_centers / self.scaling.length
         required = ([self.d_agent] if scenario.n_agents > 1 else []) + list(self.d_obs)
         self._d_min = float(min(required, default=1.0))
+        self._vertices = VertexSearch(scenario, self.settings, maps, self.scaling.state, self.scaling.length)
+        self._held_tight = False  # whether the last vertex held an obstacle half-space tight
         self._margin = self.settings.collision_margin  # relative margin on required distances (`_final_phase` widens it)
         self._build_core()
 
@@ -1025,7 +1019,7 @@ class Refiner:
         return states, u.reshape(s.n_agents, s.horizon, s.nu)
 
     def _vertex(self, z: np.ndarray) -> tuple[tuple[np.ndarray, np.ndarray] | None, bool]:
-        """Each agent's controls moved to the best vertex near iterate z (`_agent_vertex`), with the obstacle
+        """Each agent's controls moved to the best vertex near iterate z (`planner.vertex`), with the obstacle
         half-spaces that are nearly tight in z held tight.
 
         Returns (plan or None when nothing changed, certified). certified: every agent's vertex meets the
@@ -1033,17 +1027,9 @@ class Refiner:
         and no two agents come near each other. With no half-space tight, that is the collision-free optimum
         (global, if the plan is clear); with some, it is a KKT point of the collision-avoiding problem, the
         fixed point SCP converges to."""
-        s = self.scenario
         states, controls = self._from_z(z)
-        u = np.clip(controls, -s.u_max, s.u_max).reshape(s.n_agents, -1)  # (N, T*nu)
-        changed, certified = False, True
-        self._held_tight = False  # whether some agent's vertex holds an obstacle half-space tight
-        for i in range(s.n_agents):
-            new, optimal = self._agent_vertex(i, u[i], states[i, :, : s.dim])
-            if new is not None:
-                u[i], changed = new, True
-            certified = certified and optimal
-        plan = self._rollout(u) if changed else None
+        u, certified, self._held_tight = self._vertices.search(states, controls, self._margin)
+        plan = self._rollout(u) if u is not None else None
         if certified and plan is not None:
             # A pair that nearly touches may bind, and its multiplier couples two agents' LPs: no certificate.
             certified = self._may_certify(self._to_z(*plan))
@@ -1055,172 +1041,6 @@ class Refiner:
             return True
         sep = self.scenario.agent_separation / self.scaling.length
         return bool(pair_distances(self._positions(z)).min() >= sep * (1 + self.settings.vertex_near))
-
-    def _agent_vertex(self, i: int, u: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray | None, bool]:
-        """Agent i's controls u (T*nu,) moved to the best vertex of its LP near them; pos (T+1, dim) are the
-        positions of the iterate. Rows held as equalities: the terminal condition x(T) = goal and the obstacle
-        half-spaces within vertex_near of tight in pos (normals at pos). Saturated controls stay at the bound;
-        on every subset of the vertex_support largest others (plus one per tight half-space) as large as the
-        rank of those rows, they are solved exactly, keeping the admissible solution with least fuel. When
-        those controls contain the optimal support, this is the exact LP vertex that OSQP's polishing often
-        misses on these degenerate problems (ADMM leaves a tail of tiny burns). When they do not, the primer
-        vector points at the missing burns (coasts where it exceeds 1, as in a simplex pivot): up to
-        vertex_pivots times, those join the support and the search is repeated. Then the active set is
-        corrected: a half-space whose multiplier is negative is released, a violated one is added, and the
-        normals are re-taken at the vertex (Newton steps on the tangency), a few rounds in all.
-
-        Returns (controls or None when no vertex was found, optimal): optimal when multipliers lam (free, on
-        the terminal rows) and mu >= 0 (on the half-spaces) make the primer vector g_k . lam + n_k . mu equal
-        sign(u_k) on the burns, at most 1 in size on the coasts, at least 1 with u's sign where saturated."""
-        s, cfg = self.scenario, self.settings
-        g = self._g / self.scaling.state[:, None]  # (nx, T*nu)
-        rhs = (s.goals[i] - s.starts[i] @ self._a_t.T) / self.scaling.state  # (nx,)
-        if not s.n_obstacles:
-            return self._lp_vertex(g, rhs, u, s.nx)[:2]
-        need = s.obstacle_separation * (1 + self._margin)  # (M,)
-        dist = obstacle_distances(s, pos[None])[0]  # (M, T+1)
-        inner = dist[:, 1:-1]
-        if np.any(inner < self.settings.deep_fraction * s.obstacle_separation[:, None]):
-            return None, False  # a path deep inside a keep-out zone has no meaningful tangent
-        active = {(int(m), int(t) + 1) for m, t in zip(*np.nonzero(inner < need[:, None] * (1 + cfg.vertex_near)),
-                                                      strict=True)}
-        found, optimal = None, False
-        for _ in range(6):
-            rows, rows_rhs = self._tangent_rows(i, sorted(active), pos)
-            e, e_rhs = np.vstack([g, rows]), np.concatenate([rhs, rows_rhs])
-            new, optimal, mu = self._lp_vertex(e, e_rhs, u if found is None else found, s.nx)
-            if new is None:
-                break
-            moved = found is None or np.abs(new - found).max() > 1e-12 * s.u_max
-            found = new
-            pos = self._rollout_agent(i, found)[:, : s.dim]
-            dist = obstacle_distances(s, pos[None])[0]
-            violated = {(int(m), int(t) + 1) for m, t in zip(*np.nonzero(dist[:, 1:-1] < need[:, None] * (1 - 1e-9)),
-                                                             strict=True)} - active
-            if violated:
-                active |= violated
-            elif mu is not None and mu.size and mu.min() < -1e-9:
-                active.discard(sorted(active)[int(np.argmin(mu))])
-            elif not active or not moved:
-                break  # no half-space held, or its normals are taken at the vertex itself: a fixed point
-        self._held_tight = self._held_tight or bool(active)
-        return found, optimal and found is not None
-
-    def _tangent_rows(self, i: int, active: list, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Agent i's obstacle half-spaces n . (p(t) - c_m) >= need_m for the (m, t) in active, as rows of
-        scaled controls: ((K, T*nu), (K,)); n is the unit normal at pos (T+1, dim)."""
-        s, nx, dim = self.scenario, self.scenario.nx, self.scenario.dim
-        if not active:
-            return np.zeros((0, s.horizon * s.nu)), np.zeros(0)
-        m, t = np.array(active).T
-        diff = pos[t] - s.obstacle_centers[m]
-        normal = diff / np.linalg.norm(diff, axis=1, keepdims=True)  # (K, dim)
-        idx = t[:, None] * nx + np.arange(dim)  # (K, dim) rows of the rollout maps
-        rows = np.einsum("kd,kdc->kc", normal, self._gamma[idx])
-        free = np.einsum("kd,kdc,c->k", normal, self._phi[idx], s.starts[i])  # the start's share of n . p(t)
-        need = s.obstacle_separation[m] * (1 + self._margin)
-        rhs = need + np.einsum("kd,kd->k", normal, s.obstacle_centers[m]) - free
-        return rows / self.scaling.length, rhs / self.scaling.length
-
-    def _rollout_agent(self, i: int, u: np.ndarray) -> np.ndarray:
-        """(T+1, nx) states of agent i under controls u (T*nu,)."""
-        return (self._phi @ self.scenario.starts[i] + self._gamma @ u).reshape(-1, self.scenario.nx)
-
-    def _lp_vertex(self, e: np.ndarray, rhs: np.ndarray, u: np.ndarray, n_free: int
-                   ) -> tuple[np.ndarray | None, bool, np.ndarray | None]:
-        """The vertex search of `_agent_vertex` for rows e u = rhs (e: (R, T*nu)), from controls u; the
-        multipliers of rows after the first n_free must be >= 0 for optimality. Returns (controls or None,
-        optimal, those multipliers or None)."""
-        s, cfg = self.scenario, self.settings
-        tol = cfg.vertex_tol * s.u_max
-        strict = self._lp_vertex_at(e, rhs, u, n_free, s.u_max - tol)
-        near = (np.abs(u) >= s.u_max * (1 - cfg.vertex_near)) & (np.abs(u) < s.u_max - tol)
-        if strict[1] or not near.any():
-            return strict
-        # Controls near the bound, taken at it: a guess or a loose ADMM iterate rarely saturates exactly.
-        loose = self._lp_vertex_at(e, rhs, u, n_free, s.u_max * (1 - cfg.vertex_near))
-        return loose if loose[1] or strict[0] is None else strict
-
-    def _lp_vertex_at(self, e: np.ndarray, rhs: np.ndarray, u: np.ndarray, n_free: int, bound: float
-                      ) -> tuple[np.ndarray | None, bool, np.ndarray | None]:
-        """`_lp_vertex` with the controls whose size is at least `bound` held saturated."""
-        s, cfg = self.scenario, self.settings
-        tol = cfg.vertex_tol * s.u_max
-        sat = np.abs(u) >= bound
-        size = np.where(sat, 0.0, np.abs(u))
-        support = np.argsort(-size)[: cfg.vertex_support + e.shape[0] - n_free]
-        support = support[size[support] > tol]
-        u_sat = np.where(sat, np.sign(u) * s.u_max, 0.0)
-        rest = rhs - e @ u_sat
-        found, optimal, mu = None, False, None
-        for _ in range(cfg.vertex_pivots + 1):
-            best = self._best_subset(e, np.sort(support), rest, s.u_max) if support.size else None
-            if best is None:
-                break
-            found = u_sat.copy()
-            found[best[0]] = best[1]
-            optimal, primer, lam = self._primer(e, found, s.u_max, tol, n_free)
-            mu = None if lam is None else lam[n_free:]
-            if optimal or primer is None:
-                break
-            coast = (np.abs(found) <= tol) & ~sat
-            enter = np.flatnonzero(coast & (np.abs(primer) > 1 + 1e-9))
-            if enter.size == 0:
-                break
-            support = np.union1d(best[0], enter[np.argsort(-np.abs(primer[enter]))][:2])
-        return found, optimal, mu
-
-    @staticmethod
-    def _best_subset(g: np.ndarray, support: np.ndarray, rest: np.ndarray, u_max: float) -> tuple[np.ndarray, np.ndarray] | None:
-        """The least-fuel exact solution v of g[:, c] v = rest with |v| <= u_max, over the subsets c of support as
-        large as its rank: (c, v), or None when there is none."""
-        # A vertex has as many nonzero free controls as the terminal equations have rank (below nx for an
-        # in-plane CWH transfer, whose out-of-plane rows are zero).
-        rank = np.linalg.matrix_rank(g[:, support])
-        subsets = support[_subsets(support.size, rank)]  # (C, rank)
-        m = g[:, subsets].transpose(1, 0, 2)  # (C, nx, rank)
-        # Least squares on each subset by its normal equations, batched (a tiny ridge keeps singular subsets
-        # solvable); the cheapest few that pass a loose residual test are re-solved exactly.
-        mt = m.transpose(0, 2, 1)
-        mtm = mt @ m
-        mtm += 1e-13 * np.trace(mtm, axis1=1, axis2=2)[:, None, None] * np.eye(rank)
-        sol = np.linalg.solve(mtm, (mt @ rest)[..., None])[..., 0]  # (C, rank)
-        residual = np.abs(np.einsum("cnk,ck->cn", m, sol) - rest).max(axis=1)
-        scale = max(1.0, np.abs(rest).max())
-        ok = np.flatnonzero((residual <= 1e-8 * scale) & (np.abs(sol).max(axis=1) <= u_max * (1 + 1e-9)))
-        for c in ok[np.argsort(np.abs(sol[ok]).sum(axis=1))][:8]:
-            exact, *_ = np.linalg.lstsq(m[c], rest, rcond=None)
-            if np.abs(m[c] @ exact - rest).max() <= 1e-12 * scale and np.abs(exact).max() <= u_max:
-                return subsets[c], exact
-        return None
-
-    @staticmethod
-    def _primer_optimal(g: np.ndarray, u: np.ndarray, u_max: float, tol: float) -> bool:
-        """Whether controls u (T*nu,) minimize sum |u| among controls with the same g u and |u| <= u_max."""
-        return Refiner._primer(g, u, u_max, tol)[0]
-
-    @staticmethod
-    def _primer(g: np.ndarray, u: np.ndarray, u_max: float, tol: float, n_free: int | None = None
-                ) -> tuple[bool, np.ndarray | None, np.ndarray | None]:
-        """(optimal, primer vector (T*nu,), multipliers (R,)), the last two None when there are no burns: the
-        primer-vector conditions for u to minimize sum |u| subject to g u = g u (g: (R, T*nu)) and |u| <= u_max,
-        with multipliers fitted on the unsaturated burns. Rows after the first n_free (all rows when None)
-        are inequalities g_r u >= held tight, whose multipliers must be >= 0."""
-        sat = np.abs(u) >= u_max - tol
-        burn = (np.abs(u) > tol) & ~sat
-        if not burn.any():
-            return False, None, None
-        lam, *_ = np.linalg.lstsq(g[:, burn].T, np.sign(u[burn]), rcond=None)
-        primer = g.T @ lam
-        coast = ~burn & ~sat
-        n_free = g.shape[0] if n_free is None else n_free
-        optimal = bool(
-            np.abs(primer[burn] - np.sign(u[burn])).max() <= 1e-7
-            and np.all(np.abs(primer[coast]) <= 1 + 1e-9)
-            and np.all(primer[sat] * np.sign(u[sat]) >= 1 - 1e-9)
-            and np.all(lam[n_free:] >= -1e-9)
-        )
-        return optimal, primer, lam
 
 
 def refine(

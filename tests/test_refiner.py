@@ -9,6 +9,7 @@ from planner.metrics import evaluate
 from planner.reference import cvxpy_subproblem, lp_optimum
 from planner.refiner import Refiner, RefinerSettings, SolverStatus, refine
 from planner.scenario import Scenario, load_scenario
+from planner.vertex import primer_optimal
 
 
 def single_agent(goal, dim=2, **kw):
@@ -52,12 +53,12 @@ def test_vertex_certificate_accepts_the_lp_optimum_and_rejects_a_costlier_plan()
     r = Refiner(s)
     g = r._g / r.scaling.state[:, None]
     u_opt = np.asarray(lp_optimum(s)[1], float).reshape(-1)
-    assert Refiner._primer_optimal(g, u_opt, s.u_max, 1e-9 * s.u_max)
+    assert primer_optimal(g, u_opt, s.u_max, 1e-9 * s.u_max)
     # Same x(T), more fuel: halfway to the minimum-norm plan, which spreads the burns over every step.
     u_bad = 0.5 * u_opt + 0.5 * np.linalg.pinv(g) @ (g @ u_opt)
     assert np.allclose(g @ u_bad, g @ u_opt)
     assert np.abs(u_bad).sum() > np.abs(u_opt).sum() * (1 + 1e-6)
-    assert not Refiner._primer_optimal(g, u_bad, s.u_max, 1e-9 * s.u_max)
+    assert not primer_optimal(g, u_bad, s.u_max, 1e-9 * s.u_max)
 
 
 def test_vertex_pivots_find_the_lp_optimum_when_the_iterate_misses_a_burn():
