@@ -14,7 +14,8 @@ penalties (weight M), so an infeasible linearization still yields a step.
 
 Phases:
 0. Warm start only: the vertex of the given iterate (see finishing, below). Certified optimal for every agent's
-   collision-free LP and clear of every keep-out zone, it is the global optimum and is returned with no QP.
+   collision-free LP and clear of every keep-out zone, it is the global optimum; certified with obstacle
+   half-spaces held tight, a KKT point of the problem. Either way it is returned with no QP.
    A start whose vertex or finished plan is merely clear goes straight to the final phase (3): linearized
    at a clear plan, the hard half-spaces admit it, so every final solve is feasible without a trust region.
 1. A better first linearization point. For long horizons: the same scenario solved on a coarser grid
@@ -42,7 +43,7 @@ change of the unsaturated controls lands x(T) on the goal, and the states are ro
 dynamics. Collision rows carry a small relative margin so that these corrections rarely create overlap; where
 ADMM's residuals exceed it, the minimum-norm control change that moves the overlapping pairs apart (to first
 order, keeping x(T)) repairs the plan (`_repair`).
-Final-phase iterates also yield vertex candidates (`_vertex`), per agent: saturated controls at the bound; the
+Final-phase iterates also yield vertex candidates (`_vertex`, `planner.vertex`), per agent: saturated controls at the bound; the
 terminal condition and the obstacle half-spaces that are nearly tight, held tight, solved exactly on a small
 subset of the largest other controls; then, where the primer vector asks for burns outside that subset,
 re-solved with them (simplex-like pivots), and the tight set corrected by the half-spaces' multipliers and
