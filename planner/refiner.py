@@ -126,9 +126,13 @@ class RefinerSettings:
     certify_start: bool = True  # first try the vertex of a given start: certified optimal and clear, it is final
     clear_start_final: bool = True  # ... and a start whose exact plan is clear goes straight to the final phase
     trust_radius: float = 1.0  # loop trust region, in units of the smallest required distance
-    candidate_buffer: float = 0.5  # pairs closer than (1 + buffer) * d in the initial iterate get rows
+    # Pairs closer than (1 + buffer) * d in the initial iterate get rows. Fewer rows make each ADMM iteration
+    # cheaper (pro-10: 0.33 ms without collision rows, 0.7 ms with the pattern of 0.5 and 1.0); 0.25 and 0.5
+    # against 0.5 and 1.0, same runs: pro-10 median time 0.65-1.03x on three groups of 8-24 seeds (fuel within
+    # +-0.3 %), di2d-10 cold 0.88x.
+    candidate_buffer: float = 0.25
     deep_fraction: float = 0.5  # centres closer than this * d: the normal is taken across the motion
-    growth_buffer: float = 1.0  # when the pattern must grow, pairs closer than (1 + this) * d join it
+    growth_buffer: float = 0.5  # when the pattern must grow, pairs closer than (1 + this) * d join it
     osqp_max_iter: int = 4000
     polish: bool = False
     osqp_extra: dict = field(default_factory=dict)  # further OSQP settings, passed to setup as they are
