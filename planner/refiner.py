@@ -95,8 +95,9 @@ class RefinerSettings:
     prox_convex_control: float = 0.05  # ... on the controls without collision rows (the centre is the cold start)
     # OSQP tolerances of the final proximal solves. With collision rows the limit is a local optimum and many
     # cheap inexact steps beat few exact ones (pro-10, 2 seeds: a third of the ADMM iterations, +0.2-0.3 % fuel);
-    # without them it is the LP optimum, which needs the tight tolerance.
-    final_eps: tuple[float, ...] = (1e-4,) * 20
+    # without them it is the LP optimum, which needs the tight tolerance. At most 12 solves: the slowest pro-10
+    # instances crept on to 20 for little (40 seeds, same runs: fuel +0.03 %, per-instance time 0.94x).
+    final_eps: tuple[float, ...] = (1e-4,) * 12
     # Without collision rows a certified vertex usually ends the phase at the first solve, and a loose one
     # already shows the optimal support (pro-1, 40 seeds: half the ADMM iterations, the same LP optimum).
     convex_final_eps: tuple[float, ...] = (1e-3, 1e-4) + (1e-5,) * 8
