@@ -35,16 +35,18 @@ HYBRID_N = {"di2d-1": 100, "di2d-10": 40, "pro-1": 100, "pro-10": 30}
 NOTES = {
     "pro-10": "Note: the pro-10 ground truth is the refiner's cold-start plan, a local optimum of a nonconvex "
     "problem, and different starts reach different local optima (a few percent apart in fuel). Three networks: "
-    "pro-10-joint (ours, default: one network over all ten deputies, trained on 1959 pro-10 instances solved by "
-    "the current refiner (the first 320 by the one before it), seeds 1000 on, disjoint from the test split); "
-    "pro-10-paper (the paper's architecture "
-    "on the same data); pro-10-per-agent (ours, one network shared by the deputies, trained on pro-1 data: it "
-    "plans each deputy's own transfer and ignores the others, so its plans collide). The refiner's pro-10 cold "
-    "start begins with the same scenario on a 5x coarser grid, which reaches better local optima than the cold "
-    "start that made the ground truth (the collision-free optimum): the cold fuel below is lower than the "
-    "ground truth's, and a network trained on that ground truth starts the refiner in a worse basin. The pro-10 "
-    "data is 1959 instances against the paper's 30k: a cold solve took about 3 s on this 2-core machine when "
-    "the data was made (now about 1 s), so 30k would take about 12 hours with both cores (now about 4.5).",
+    "pro-10-joint (ours, default: one network over all ten deputies, trained on 7020 pro-10 instances, seeds "
+    "1000 on, disjoint from the test split, solved by the refiners of 2026-12-15); pro-10-paper (the paper's "
+    "architecture on the same data); pro-10-per-agent (ours, one network shared by the deputies, trained on "
+    "pro-1 data: it plans each deputy's own transfer and ignores the others, so its plans collide). The test "
+    "split (seeds 0-29) was re-solved by the current refiner. The networks' plans collide (the worst pair "
+    "comes within about 12 % of the required distance) and their state error is no smaller than the "
+    "minimum-energy transfer's: they predict each deputy's transfer, not the avoidance, so a refinement from them is no "
+    "faster than the cold start, which begins from a coarse-grid plan, and lands in slightly worse local "
+    "optima. The joint network trained on 1959 instances of an earlier refiner did the same on 40 held-out "
+    "instances (fuel 1.047x against 1.046x the cold start's). The pro-10 data is 7020 instances against the "
+    "paper's 30k: a cold solve takes about 1 s (1.5 s mean) on this 2-core machine, so 30k would take about "
+    "6 hours with both cores; the session allowed 45 minutes of datagen.",
 }
 # Families whose cold solves cost minutes: the cold side of the hybrid table is the datagen record.
 COLD_RECORDED: tuple[str, ...] = ()  # e.g. ("pro-10",) when its cold solves are too slow to repeat
