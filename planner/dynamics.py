@@ -97,6 +97,10 @@ class HorizonMaps:
     phi: np.ndarray
     gamma: np.ndarray
 
+    def states(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Stacked states x(0..T), (..., (T+1)*nx), from starts x0 (..., nx) and stacked controls u (..., T*nu)."""
+        return x0 @ self.phi.T + u @ self.gamma.T
+
 
 def horizon_maps(scenario: Scenario) -> HorizonMaps:
     """The scenario's HorizonMaps, cached per (dynamics, dt, horizon): a service solves many scenarios of a family."""

@@ -351,7 +351,8 @@ class Refiner:
         self.b_s = self.b * self.scaling.u_ref / sc[:, None]  # D^-1 B u_ref
         self.lay = _Layout(scenario.n_agents, scenario.horizon, scenario.nx, scenario.nu)
         maps = horizon_maps(scenario)
-        self._g, self._a_t, self._phi, self._gamma = maps.g, maps.a_t, maps.phi, maps.gamma
+        self._maps = maps
+        self._g, self._a_t, self._gamma = maps.g, maps.a_t, maps.gamma
         self.d_agent = scenario.agent_separation / self.scaling.length
         self.d_obs = scenario.obstacle_separation / self.scaling.length
         self.obs_c = scenario.obstacle_centers / self.scaling.length
@@ -479,7 +480,7 @@ class Refiner:
         if k_rows:
             indptr, indices, order = _csc_layout(np.concatenate(rows), np.concatenate(cols), n_rows, n_var)
         else:  # the core alone: its layout is shared by every scenario of this shape
-            indptr, indices, order = self._core_layout()
+            indptr, indices, order = _core_csc(*self._shape)
         position = np.empty_like(order)
         position[order] = np.arange(order.size)  # entry id -> CSC position
         self._coll_pos = position[self._core[0].size : self._core[0].size + n_coll_entries]
@@ -525,10 +526,6 @@ class Refiner:
             self._qp.warm_start(x=z)
         self._y = None  # no solution of this QP yet
         self._setups += 1
-
-    def _core_layout(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """`_csc_layout` of the core rows alone, cached with their pattern."""
-        return _core_csc(*self._shape)
 
     def _solve(self):
         """One OSQP solve, counted; its duals are kept for a later setup (`_dual_carry`)."""
@@ -650,15 +647,16 @@ class Refiner:
                                if self._held_tight else "the initial iterate's vertex is the certified optimum")
                     return self._result(SolverStatus.CONVERGED, message, [plan], t_start, 0.0, 0.0, warm)
                 clear = plan
-            if clear is None and (plan := self._candidate(z))[2].feasible:
+            if clear is None and cfg.clear_start_final and (plan := self._candidate(z))[2].feasible:
                 clear = plan
-        if clear is not None and cfg.clear_start_final:
+        final_only = clear is not None and cfg.clear_start_final
+        if final_only:
             z = self._to_z(clear[0], clear[1])
         elif self.scenario.n_agents > 1 or self.scenario.n_obstacles > 0:
             z = self._first_iterate(z, np.asarray(states, float) if warm else None)
         z = self._start_pattern(z)
         t_setup = time.perf_counter() - t_start
-        if clear is not None and cfg.clear_start_final:
+        if final_only:
             # Linearized at a clear plan, the final phase's hard half-spaces admit that plan, so every solve
             # is feasible and no trust-region loop is needed (di2d-1: half of the network guesses).
             status, message = SolverStatus.CONVERGED, "the start was clear: final phase only"
@@ -755,7 +753,7 @@ class Refiner:
             self._history.append(IterationRecord(len(self._history) + 1, self._fuel(z), self._max_slack(z), step,
                                                  res.info.iter,
                                                  f"{res.info.status} (final, polish {res.info.status_polish})"))
-            if self._may_certify(z):
+            if self._may_certify(self._positions(z)):
                 vertex, certified = self._vertex(z)
                 vertex_of = z
                 if vertex is not None:
@@ -1021,7 +1019,7 @@ class Refiner:
     def _rollout(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Plan (states, controls) of the controls u (N, T*nu), rolled out exactly from the starts."""
         s = self.scenario
-        states = (s.starts @ self._phi.T + u @ self._gamma.T).reshape(s.n_agents, s.horizon + 1, s.nx)
+        states = self._maps.states(s.starts, u).reshape(s.n_agents, s.horizon + 1, s.nx)
         return states, u.reshape(s.n_agents, s.horizon, s.nu)
 
     def _vertex(self, z: np.ndarray) -> tuple[tuple[np.ndarray, np.ndarray] | None, bool]:
@@ -1038,15 +1036,15 @@ class Refiner:
         plan = self._rollout(u) if u is not None else None
         if certified and plan is not None:
             # A pair that nearly touches may bind, and its multiplier couples two agents' LPs: no certificate.
-            certified = self._may_certify(self._to_z(*plan))
+            certified = self._may_certify(plan[0][:, :, : self.scenario.dim] / self.scaling.length)
         return plan, certified
 
-    def _may_certify(self, z: np.ndarray) -> bool:
-        """Whether a vertex of iterate z could be certified (`_vertex`): no two agents nearly touch."""
+    def _may_certify(self, pos: np.ndarray) -> bool:
+        """Whether a vertex of a plan with scaled positions pos (N, T+1, dim) could be certified (`_vertex`): no
+        two agents nearly touch."""
         if self.scenario.n_agents == 1:
             return True
-        sep = self.scenario.agent_separation / self.scaling.length
-        return bool(pair_distances(self._positions(z)).min() >= sep * (1 + self.settings.vertex_near))
+        return bool(pair_distances(pos).min() >= self.d_agent * (1 + self.settings.vertex_near))
 
 
 def refine(

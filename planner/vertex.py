@@ -39,9 +39,10 @@ class VertexSearch:
 
     def __init__(self, scenario: Scenario, settings: RefinerSettings, maps: HorizonMaps, scale: np.ndarray,
                  length: float):
-        self.scenario, self.settings = scenario, settings
-        self.g, self.a_t, self.phi, self.gamma = maps.g, maps.a_t, maps.phi, maps.gamma
-        self.scale, self.length = scale, length
+        self.scenario, self.settings, self.maps = scenario, settings, maps
+        self.phi, self.gamma, self.length = maps.phi, maps.gamma, length
+        self.g = maps.g / scale[:, None]  # (nx, T*nu): controls -> scaled x(T), the terminal rows
+        self.rhs = (scenario.goals - scenario.starts @ maps.a_t.T) / scale  # (N, nx): their right-hand sides
 
     def search(self, states: np.ndarray, controls: np.ndarray, margin: float
                ) -> tuple[np.ndarray | None, bool, bool]:
@@ -76,8 +77,7 @@ class VertexSearch:
         vector g_k . lam + n_k . mu equal sign(u_k) on the burns, at most 1 in size on the coasts, at least 1
         with u's sign where saturated."""
         s, cfg = self.scenario, self.settings
-        g = self.g / self.scale[:, None]  # (nx, T*nu)
-        rhs = (s.goals[i] - s.starts[i] @ self.a_t.T) / self.scale  # (nx,)
+        g, rhs = self.g, self.rhs[i]
         if not s.n_obstacles:
             return (*self._lp_vertex(g, rhs, u, s.nx)[:2], False)
         need = s.obstacle_separation * (1 + margin)  # (M,)
@@ -96,7 +96,7 @@ class VertexSearch:
                 break
             moved = found is None or np.abs(new - found).max() > 1e-12 * s.u_max
             found = new
-            pos = self._rollout_agent(i, found)[:, : s.dim]
+            pos = self.maps.states(s.starts[i], found).reshape(-1, s.nx)[:, : s.dim]
             dist = obstacle_distances(s, pos[None])[0]
             violated = {(int(m), int(t) + 1) for m, t in zip(*np.nonzero(dist[:, 1:-1] < need[:, None] * (1 - 1e-9)),
                                                              strict=True)} - active
@@ -123,10 +123,6 @@ class VertexSearch:
         need = s.obstacle_separation[m] * (1 + margin)
         rhs = need + np.einsum("kd,kd->k", normal, s.obstacle_centers[m]) - free
         return rows / self.length, rhs / self.length
-
-    def _rollout_agent(self, i: int, u: np.ndarray) -> np.ndarray:
-        """(T+1, nx) states of agent i under controls u (T*nu,)."""
-        return (self.phi @ self.scenario.starts[i] + self.gamma @ u).reshape(-1, self.scenario.nx)
 
     def _lp_vertex(self, e: np.ndarray, rhs: np.ndarray, u: np.ndarray, n_free: int
                    ) -> tuple[np.ndarray | None, bool, np.ndarray | None]:

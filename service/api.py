@@ -209,11 +209,11 @@ v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_api_key)], responses=
 ops = APIRouter()
 
 
-
 def _warm(options: dict, guess: dict) -> bool:
     """Refine from the guess only when it is the network's: the straight-line fallback is a worse start than
     the refiner's own cold start (the collision-free optimum, or a coarse-grid plan)."""
     return bool(options["warm_start"]) and guess.get("source") == "mlp"
+
 
 @v1.post(
     "/plans",
