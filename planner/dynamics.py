@@ -90,16 +90,23 @@ def rollout_maps(a: np.ndarray, b: np.ndarray, horizon: int) -> tuple[np.ndarray
 @dataclass(frozen=True)
 class HorizonMaps:
     """The linear maps of one (dynamics, dt, T), shared read-only by every scenario that has them:
-    a_t: (nx, nx), x(0) -> x(T); g: (nx, T*nu), u -> x(T); phi, gamma: the rollout maps."""
+    a_t: (nx, nx), x(0) -> x(T); g: (nx, T*nu), u -> x(T); g_pinv: (T*nu, nx), its pseudo-inverse;
+    phi, gamma: the rollout maps."""
 
     a_t: np.ndarray
     g: np.ndarray
+    g_pinv: np.ndarray
     phi: np.ndarray
     gamma: np.ndarray
 
     def states(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Stacked states x(0..T), (..., (T+1)*nx), from starts x0 (..., nx) and stacked controls u (..., T*nu)."""
         return x0 @ self.phi.T + u @ self.gamma.T
+
+    def min_energy(self, x0: np.ndarray, xt: np.ndarray) -> np.ndarray:
+        """Stacked controls (..., T*nu) of the minimum-energy transfer from x0 to xT (..., nx): the least-squares
+        controls that land exactly on xT (for a controllable system)."""
+        return (xt - x0 @ self.a_t.T) @ self.g_pinv.T
 
 
 def horizon_maps(scenario: Scenario) -> HorizonMaps:
@@ -110,7 +117,8 @@ def horizon_maps(scenario: Scenario) -> HorizonMaps:
 @lru_cache(maxsize=64)
 def _horizon_maps(dynamics: DoubleIntegrator | CWH, dt: float, horizon: int) -> HorizonMaps:
     a, b = _discrete(dynamics, dt)
-    maps = HorizonMaps(np.linalg.matrix_power(a, horizon), control_to_final(a, b, horizon), *rollout_maps(a, b, horizon))
-    for m in (maps.a_t, maps.g, maps.phi, maps.gamma):
+    g = control_to_final(a, b, horizon)
+    maps = HorizonMaps(np.linalg.matrix_power(a, horizon), g, np.linalg.pinv(g), *rollout_maps(a, b, horizon))
+    for m in (maps.a_t, maps.g, maps.g_pinv, maps.phi, maps.gamma):
         m.setflags(write=False)
     return maps

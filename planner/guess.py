@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from planner.dynamics import discrete
+from planner.dynamics import discrete, horizon_maps
 from planner.metrics import Metrics, evaluate
 from planner.scenario import Scenario
 
@@ -30,6 +30,15 @@ def interpolation(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
     t = np.linspace(0.0, 1.0, scenario.horizon + 1)[None, :, None]
     states = scenario.starts[:, None, :] * (1 - t) + scenario.goals[:, None, :] * t
     return states, controls_from_states(scenario, states)
+
+
+def min_energy(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """Minimum-energy start: controls (N, T, nu) of least norm that reach every goal exactly, and their exact
+    states (N, T+1, nx). Unlike the straight line it obeys the dynamics, though it may exceed u_max."""
+    maps = horizon_maps(scenario)
+    u = maps.min_energy(scenario.starts, scenario.goals)  # (N, T*nu)
+    states = maps.states(scenario.starts, u).reshape(scenario.n_agents, scenario.horizon + 1, scenario.nx)
+    return states, u.reshape(scenario.n_agents, scenario.horizon, scenario.nu)
 
 
 def controls_from_states(scenario: Scenario, states: np.ndarray) -> np.ndarray:

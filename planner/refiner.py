@@ -12,6 +12,12 @@ relative motion when the centres nearly coincide). A half-space is an inner appr
 ball, so a subproblem solution with zero slack is feasible for the true problem. The slacks are exact
 penalties (weight M), so an infeasible linearization still yields a step.
 
+The cold start (no initial iterate given) is the straight line (`planner.guess.interpolation`). A convex problem
+(one agent, no obstacles) starts instead from the minimum-energy transfer (`planner.guess.min_energy`), which
+obeys the dynamics and meets both boundary states: the first QP starts nearer its solution (pro-1, 100 seeds,
+interleaved: 0.91x the time, the same LP optimum). With collision rows the start picks the local optimum, and
+the straight line's cost less fuel (pro-10, 40 seeds: 1.3 % less).
+
 Phases:
 0. Warm start only: the vertex of the given iterate (see finishing, below). Certified optimal for every agent's
    collision-free LP and clear of every keep-out zone, it is the global optimum; certified with obstacle
@@ -66,7 +72,7 @@ import osqp
 import scipy.sparse as sp
 
 from planner.dynamics import discrete, horizon_maps
-from planner.guess import controls_from_states, interpolation
+from planner.guess import controls_from_states, interpolation, min_energy
 from planner.metrics import Metrics, evaluate, pair_distances, state_scale
 from planner.scenario import Scenario
 from planner.vertex import VertexSearch
@@ -622,12 +628,13 @@ class Refiner:
     # ---------- SCP ----------
 
     def refine(self, states: np.ndarray | None = None, controls: np.ndarray | None = None) -> RefineResult:
-        """Run SCP from (states (N, T+1, nx), controls (N, T, nu)); the straight line when None."""
+        """Run SCP from (states (N, T+1, nx), controls (N, T, nu)); the cold start when None."""
         t_start = time.perf_counter()
         cfg = self.settings
         warm = states is not None
         if states is None:
-            states, controls = interpolation(self.scenario)
+            convex = self.scenario.n_agents == 1 and self.scenario.n_obstacles == 0
+            states, controls = (min_energy if convex else interpolation)(self.scenario)
         elif controls is None:
             controls = controls_from_states(self.scenario, states)
         z = self._to_z(np.asarray(states, float), np.asarray(controls, float))
@@ -733,7 +740,7 @@ class Refiner:
         optimum of the convex problem (the LP optimum without collision rows). Returns the finished
         candidates (states, controls, metrics)."""
         cfg = self.settings
-        # extra: vertex plans, which never steer the stopping rules. A convex cold start's straight line is no
+        # extra: vertex plans, which never steer the stopping rules. A convex cold start is no
         # candidate: the final solves start from it.
         candidates = [self._candidate(z)] if self._k_rows or warm else []
         extra = []
@@ -1053,5 +1060,5 @@ def refine(
     controls: np.ndarray | None = None,
     settings: RefinerSettings | None = None,
 ) -> RefineResult:
-    """Refine a plan for `scenario` from the given initial iterate (straight line when None)."""
+    """Refine a plan for `scenario` from the given initial iterate (the cold start when None)."""
     return Refiner(scenario, settings).refine(states, controls)

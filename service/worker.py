@@ -95,7 +95,7 @@ def refine_job(
     max_iterations: int,
     time_limit_s: float | None,
 ) -> dict[str, Any]:
-    """Refine `scenario` from (states, controls), or from the straight line when states is None."""
+    """Refine `scenario` from (states, controls), or from the refiner's cold start when states is None."""
     from planner.refiner import RefinerSettings, refine
     from planner.scenario import Scenario
 

@@ -74,3 +74,22 @@ def test_a_control_held_over_k_steps_is_one_step_of_k_dt():
     x_coarse = rollout(*discrete(coarse), s.starts, u)
     x_fine = rollout(*discrete(s), s.starts, np.repeat(u, k, axis=1))
     np.testing.assert_allclose(x_fine[:, ::k], x_coarse, rtol=1e-9, atol=1e-9 * np.abs(x_coarse).max())
+
+
+def test_min_energy_start_is_the_least_norm_transfer_of_the_double_integrator():
+    # Closed form per axis, dt = 1: p(T) = sum_k (T - k - 1/2) u_k and v(T) = sum_k u_k, so the least-norm controls
+    # are u_k = alpha (T - k - 1/2) + beta, with (alpha, beta) fixed by the two terminal conditions.
+    from planner.guess import min_energy
+    from planner.metrics import evaluate
+
+    s = sample("di2d-1", 0)
+    states, controls = min_energy(s)
+    t = s.horizon
+    lever = t - np.arange(t) - 0.5
+    m = np.array([[lever @ lever, lever.sum()], [lever.sum(), t]])
+    for axis in range(2):
+        alpha, beta = np.linalg.solve(m, [s.goals[0, axis] - s.starts[0, axis], 0.0])  # rest to rest
+        np.testing.assert_allclose(controls[0, :, axis], alpha * lever + beta, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(states[:, 0], s.starts, atol=1e-12)
+    np.testing.assert_allclose(states[:, -1], s.goals, atol=1e-12)
+    assert evaluate(s, states, controls).violations.dynamics < 1e-12
