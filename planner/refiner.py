@@ -25,7 +25,8 @@ Phases:
    A start whose vertex or finished plan is merely clear goes straight to the final phase (3): linearized
    at a clear plan, the hard half-spaces admit it, so every final solve is feasible without a trust region.
 1. A better first linearization point. For long horizons: the same scenario solved on a coarser grid
-   (from the start's samples on that grid, for a warm start), its controls held over each coarse step. Else,
+   (from the start's samples on that grid, for a warm start), its controls held over each coarse step; a
+   warm start also solves the cold coarse problem and keeps the plan with less fuel (`coarse_portfolio`). Else,
    for a cold start: the collision-free optimum (one loose QP), far better than lines that cross each other.
 2. SCP loop at a loose OSQP tolerance: relinearize, recentre the proximal terms (positions in collision
    rows, controls) and the trust region, solve. Converged when the slacks are below slack_tol and either
@@ -130,6 +131,7 @@ class RefinerSettings:
     coarse_factor: int = 5  # ... or, for long horizons, from the plan on a grid this many times coarser
     coarse_min_steps: int = 10  # ... when that grid still has this many steps
     warm_coarse: bool = True  # ... and so do long-horizon warm starts, from the start's samples on that grid
+    coarse_portfolio: bool = True  # ... which then also solve the cold coarse problem and keep the better plan
     certify_start: bool = True  # first try the vertex of a given start: certified optimal and clear, it is final
     clear_start_final: bool = True  # ... and a start whose exact plan is clear goes straight to the final phase
     trust_radius: float = 1.0  # loop trust region, in units of the smallest required distance
@@ -679,6 +681,15 @@ class Refiner:
         collision-free optimum."""
         cfg = self.settings
         coarse = self._coarse_start(states) if states is None or cfg.warm_coarse else None
+        origin = "the start" if states is not None else "the straight line"
+        if coarse is not None and states is not None and cfg.coarse_portfolio:
+            # A guess can lead to a worse local optimum than the straight line (pro-10: 4 % more fuel), and the
+            # coarse plans' fuels rank the fine optima they lead to (in the same order on 12 of 12 pro-10 test
+            # instances): solve the cold coarse problem too and keep the better plan.
+            cold = self._coarse_start(None)
+            if cold is not None and cold.metrics.fuel < coarse.metrics.fuel:
+                self._osqp_total += coarse.osqp_iterations  # the start's coarse solve was paid for too
+                coarse, origin = cold, "the straight line (it beat the start's)"
         if coarse is not None:
             # Its controls, held over each coarse step, are an exact plan on this grid and a near-optimal start
             # (pro-10, 12 cold seeds: about 0.6x the time of the collision-free start, fuel 0.99x).
@@ -686,8 +697,8 @@ class Refiner:
             self._osqp_total += coarse.osqp_iterations
             self._history.append(IterationRecord(0, coarse.metrics.fuel, float("nan"), float("nan"),
                                                  coarse.osqp_iterations,
-                                                 f"coarse start: T={coarse.controls.shape[1]}, {coarse.iterations} "
-                                                 f"iterations, {coarse.status.value}"))
+                                                 f"coarse start from {origin}: T={coarse.controls.shape[1]}, "
+                                                 f"{coarse.iterations} iterations, {coarse.status.value}"))
             return self._to_z(*self._rollout(u))
         if states is not None:
             return z  # a warm start is a better point than the collision-free optimum

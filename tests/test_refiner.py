@@ -125,7 +125,7 @@ def test_a_long_horizon_cold_start_begins_from_the_coarse_plan():
     s = Scenario.model_validate({**full, "agents": full["agents"][:4]})
     r = refine(s)
     assert r.status == SolverStatus.CONVERGED and r.metrics.feasible
-    assert r.history[0].osqp_status.startswith("coarse start: T=20")
+    assert r.history[0].osqp_status.startswith("coarse start from the straight line: T=20")
     assert r.osqp_iterations == sum(h.osqp_iterations for h in r.history)
     # Short horizons (T // coarse_factor below coarse_min_steps) start as before.
     assert not refine(sample("di2d-10", 1)).history[0].osqp_status.startswith("coarse")
@@ -138,8 +138,33 @@ def test_a_long_horizon_warm_start_is_refined_first_on_the_coarse_grid():
     # (A clear start would go straight to the final phase; this checks the path of starts that are not.)
     r = refine(s, cold.states, cold.controls, settings=RefinerSettings(clear_start_final=False))
     assert r.warm_started and r.status == SolverStatus.CONVERGED and r.metrics.feasible
-    assert r.history[0].osqp_status.startswith("coarse start: T=20")
+    assert r.history[0].osqp_status.startswith("coarse start from the start: T=20")
     assert r.metrics.fuel <= cold.metrics.fuel * 1.005
+
+
+@pytest.mark.parametrize("start_of", ["min_energy", "network"])
+def test_a_long_horizon_warm_start_keeps_the_better_of_its_own_and_the_cold_coarse_plan(start_of):
+    from planner.guess import guess, min_energy
+    from planner.learning.report import _scenarios
+    from planner.learning.train import load_test_split
+
+    if start_of == "min_energy":  # obeys the dynamics, but ignores the other agents: its coarse plan wins
+        full = sample("pro-10", 1).model_dump()
+        s = Scenario.model_validate({**full, "agents": full["agents"][:4]})
+        start = min_energy(s)
+    else:  # a pro-10 guess whose coarse plan loses to the cold one
+        s = _scenarios(load_test_split("pro-10"), 1)[0]
+        g = guess(s)
+        start = g.states, g.controls
+    coarse = s.model_copy(update={"horizon": s.horizon // 5, "dt": s.dt * 5})
+    own, cold = refine(coarse, start[0][:, ::5]), refine(coarse)  # the two coarse plans, solved apart
+    r = refine(s, *start)
+    kept = min(own, cold, key=lambda c: c.metrics.fuel)
+    assert r.history[0].fuel == pytest.approx(kept.metrics.fuel, rel=1e-12)
+    assert ("beat the start's" in r.history[0].osqp_status) == (kept is cold)
+    assert (kept is cold) == (start_of == "network")  # both branches are taken
+    off = refine(s, *start, settings=RefinerSettings(coarse_portfolio=False))
+    assert off.history[0].fuel == pytest.approx(own.metrics.fuel, rel=1e-12)
 
 
 def test_a_start_at_a_kkt_point_with_the_obstacle_binding_is_certified_without_a_qp():
