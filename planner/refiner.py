@@ -680,13 +680,14 @@ class Refiner:
         grid, refined from the samples of `states` (a warm start) when given; else, for a cold start, the
         collision-free optimum."""
         cfg = self.settings
-        coarse = self._coarse_start(states) if states is None or cfg.warm_coarse else None
+        portfolio = states is not None and cfg.coarse_portfolio
+        coarse = self._coarse_start(states, 0.25 if portfolio else 0.5) if states is None or cfg.warm_coarse else None
         origin = "the start" if states is not None else "the straight line"
-        if coarse is not None and states is not None and cfg.coarse_portfolio:
+        if coarse is not None and portfolio:
             # A guess can lead to a worse local optimum than the straight line (pro-10: 4 % more fuel), and the
             # coarse plans' fuels rank the fine optima they lead to (in the same order on 12 of 12 pro-10 test
             # instances): solve the cold coarse problem too and keep the better plan.
-            cold = self._coarse_start(None)
+            cold = self._coarse_start(None, 0.25)
             if cold is not None and cold.metrics.fuel < coarse.metrics.fuel:
                 self._osqp_total += coarse.osqp_iterations  # the start's coarse solve was paid for too
                 coarse, origin = cold, "the straight line (it beat the start's)"
@@ -964,16 +965,17 @@ class Refiner:
         rho[self._w_cols] = cfg.prox_final_control if self._k_rows else cfg.prox_convex_control
         return rho
 
-    def _coarse_start(self, states: np.ndarray | None = None) -> RefineResult | None:
-        """The scenario refined cold on a grid coarse_factor times coarser (same start, goal and u_max), when the
-        horizon divides into at least coarse_min_steps such steps; None otherwise or when that plan failed."""
+    def _coarse_start(self, states: np.ndarray | None = None, share: float = 0.5) -> RefineResult | None:
+        """The scenario refined on a grid coarse_factor times coarser (same start, goal and u_max), from the
+        samples of `states` there (cold when None), when the horizon divides into at least coarse_min_steps such
+        steps; None otherwise or when that plan failed. share: the part of time_limit_s it may use."""
         f, s = self.settings.coarse_factor, self.scenario
         if f <= 1 or s.horizon % f or s.horizon // f < self.settings.coarse_min_steps:
             return None
         # A copy keeps the cached starts, goals and obstacle centres, which do not depend on horizon or dt.
         coarse = s.model_copy(update={"horizon": s.horizon // f, "dt": s.dt * f})
-        limit = self.settings.time_limit_s  # the coarse solve gets half of it; the fine clock started before it
-        settings = replace(self.settings, time_limit_s=None if limit is None else limit / 2)
+        limit = self.settings.time_limit_s  # the fine clock started before the coarse solve
+        settings = replace(self.settings, time_limit_s=None if limit is None else limit * share)
         # itself coarse-started where its horizon allows
         result = Refiner(coarse, settings).refine(None if states is None else states[:, ::f])
         self._setups += result.setups

@@ -438,8 +438,10 @@ def build(out: str | Path = "reports/paper.md", model_dir: str | Path = "models"
             w(f"Speed-up of the network ({default[0].name}, one sample) over the cold-start refiner's median time "
               f"({_fmt(c['time_median_s'] * 1e3)} ms on this machine): **{speed:,.0f}x**.\n")
             w(f"Hybrid, first {k} test instances, refine from the network guess (`{default[0].name}`) vs cold start "
-              "(straight line; when there is anything to avoid, then the collision-free optimum, or for long "
-              "horizons the plan solved on a 5x coarser grid):\n")
+              "(the minimum-energy transfer when there is nothing to avoid; else the straight line, then the "
+              "collision-free optimum, or for long horizons the plan solved on a 5x coarser grid). A long-horizon "
+              "warm start also solves the cold coarse problem and keeps the coarse plan with less fuel, so its "
+              "time includes both coarse solves:\n")
             if rec is not None:
                 w("(Cold start: the datagen record of the same instances, solved by the same refiner code under "
                   "this machine's load at datagen time; not re-solved here because each cold solve takes minutes.)\n")
