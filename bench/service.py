@@ -327,7 +327,7 @@ async def latency_runs(args: argparse.Namespace, host: str, port: int) -> dict:
 
 async def throughput_runs(args: argparse.Namespace, host: str, port: int) -> dict:
     q = args.quick
-    counts = {"di2d-1": 40 if q else 200, "di2d-10": 10 if q else 40, "pro-1": 20 if q else 100, "pro-10": 2}
+    counts = {"di2d-1": 40 if q else 200, "di2d-10": 10 if q else 40, "pro-1": 20 if q else 100, "pro-10": 2 if q else 12}
     return {"refinement_throughput": [
         await refinement_throughput(host, port, fam, cnt, args.in_flight) for fam, cnt in counts.items()
     ]}
