@@ -1,4 +1,4 @@
-"""Initial iterates for the refiner: the straight-line (cold) start and the learned (MLP) guess.
+"""Initial iterates for the refiner: the cold starts (straight line; minimum-energy transfer) and the learned (MLP) guess.
 
 `guess(scenario)` picks the model whose family matches the scenario (dynamics, agent count, horizon, dt,
 obstacle count), runs it, pins t=0 and t=T to the boundary states, derives controls consistent with the
