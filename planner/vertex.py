@@ -48,15 +48,24 @@ class VertexSearch:
                ) -> tuple[np.ndarray | None, bool, bool]:
         """Every agent's controls moved to its vertex (`agent`), from the plan (states (N, T+1, nx), controls
         (N, T, nu)); margin: relative margin on the obstacle distances. Returns (controls (N, T*nu) or None when
-        no agent's changed, whether every agent's vertex is certified, whether some holds a half-space tight)."""
+        no agent's changed, or when two agents' vertices overlap, whether every agent's vertex is certified,
+        whether some holds a half-space tight)."""
         s = self.scenario
         u = np.clip(controls, -s.u_max, s.u_max).reshape(s.n_agents, -1)  # (N, T*nu)
         changed, certified, held = False, True, False
+        done = []  # positions (T+1, dim) of the agents searched so far
         for i in range(s.n_agents):
             new, optimal, tight = self.agent(i, u[i], states[i, :, : s.dim], margin)
             if new is not None:
                 u[i], changed = new, True
             certified, held = certified and optimal, held or tight
+            if s.n_agents > 1:
+                # Two overlapping agents make the plan infeasible and uncertifiable: stop before the others
+                # (network guesses for di2d-10 overlap by about a quarter; the search cost a tenth of the refine).
+                pos = self.maps.states(s.starts[i], u[i]).reshape(s.horizon + 1, s.nx)[:, : s.dim]
+                if done and np.linalg.norm(np.array(done) - pos, axis=-1).min() < s.agent_separation * (1 - 1e-6):
+                    return None, False, held
+                done.append(pos)
         return (u if changed else None), certified, held
 
     def agent(self, i: int, u: np.ndarray, pos: np.ndarray, margin: float) -> tuple[np.ndarray | None, bool, bool]:

@@ -79,6 +79,25 @@ def test_vertex_pivots_find_the_lp_optimum_when_the_iterate_misses_a_burn():
         assert (fuel == pytest.approx(lp_fuel, rel=1e-9)) == expect_optimal
 
 
+def test_vertex_search_stops_at_two_overlapping_agents():
+    # Two agents swapping places head-on: each one's own optimum runs straight through the middle, where they
+    # meet, so the vertex plan is infeasible and has no certificate. On parallel lanes far apart it has both.
+    def swap(lane_gap):
+        return Scenario.model_validate({
+            "dynamics": {"model": "double_integrator", "dim": 2}, "dt": 1.0, "horizon": 10, "u_max": 0.1,
+            "agent_radius": 0.05, "clearance": 0.05,
+            "agents": [{"start": [0, 0.5, 0, 0], "goal": [0.5, 0.5, 0, 0]},
+                       {"start": [0.5, 0.5 + lane_gap, 0, 0], "goal": [0, 0.5 + lane_gap, 0, 0]}]})
+
+    for gap, expect in ((0.0, False), (0.5, True)):
+        s = swap(gap)
+        r = Refiner(s)
+        u, certified, _ = r._vertices.search(*interpolation(s), r._margin)
+        assert (u is not None) == expect and certified == expect
+        if expect:
+            assert evaluate(s, *r._rollout(u)).feasible
+
+
 def test_a_start_at_the_lp_optimum_is_certified_and_returned_without_a_qp():
     s = sample("pro-1", 3)
     lp_fuel, u_opt = lp_optimum(s)
@@ -90,7 +109,8 @@ def test_a_start_at_the_lp_optimum_is_certified_and_returned_without_a_qp():
     assert r.metrics.fuel == pytest.approx(lp_fuel, rel=1e-9)
     # Half the optimal burns is the same vertex: re-solved exactly, it is certified too.
     assert Refiner(s).refine(states, 0.5 * controls).osqp_iterations == 0
-    # The straight line's controls burn at every step: they go through the QPs, to the same optimum.
+    # The cold start's controls (the minimum-energy transfer) burn at every step: they go through the QPs, to
+    # the same optimum.
     r = Refiner(s).refine()
     assert r.osqp_iterations > 0 and r.metrics.fuel == pytest.approx(lp_fuel, rel=1e-9)
 
