@@ -369,6 +369,7 @@ class Refiner:
         self._vertices = VertexSearch(scenario, self.settings, maps, self.scaling.state, self.scaling.length)
         self._held_tight = False  # whether the last vertex held an obstacle half-space tight
         self._margin = self.settings.collision_margin  # relative margin on required distances (`_final_phase` widens it)
+        self._deadline, self._late = None, False  # `refine` sets the time limit's deadline
         self._build_core()
 
     # ---------- problem data ----------
@@ -643,6 +644,8 @@ class Refiner:
         self._setups, self._osqp_total, self._history = 0, 0, []
         self._y = None
         self._margin = cfg.collision_margin
+        self._deadline = None if cfg.time_limit_s is None else t_start + cfg.time_limit_s
+        self._late = False  # whether the final phase stopped at the deadline
         clear = None  # a warm start's exact plan, clear of every keep-out zone
         if warm and cfg.certify_start:  # (the straight line's burns at every step are a vertex by chance only)
             vertex, certified = self._vertex(z)
@@ -672,6 +675,8 @@ class Refiner:
         else:
             status, message, z = self._loop(z, t_start)
         candidates = self._final_phase(z, warm) if status != SolverStatus.ERROR else [self._candidate(z)]
+        if self._late and status == SolverStatus.CONVERGED:
+            status, message = SolverStatus.TIME_LIMIT, f"final phase stopped after {cfg.time_limit_s} s"
         t_solve = time.perf_counter() - t_start - t_setup
         return self._result(status, message, candidates, t_start, t_setup, t_solve, warm)
 
@@ -760,6 +765,9 @@ class Refiner:
         grown = True  # the final weights go in at the first solve and after every new setup
         vertex_of = None  # the iterate whose vertex was last tried
         for eps in final_eps:
+            if self._deadline is not None and time.perf_counter() > self._deadline and (candidates or extra):
+                self._late = True  # the time limit binds here too, once there is a plan to return
+                break
             # Polishing costs a factorization; a loose first convex solve only shows the vertex its support.
             self._qp.update_settings(eps_abs=eps, eps_rel=eps, polishing=eps < 1e-3)
             self._relinearize(z, final=True, rho=self._final_rho() if grown else None)

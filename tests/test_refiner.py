@@ -293,3 +293,16 @@ def test_time_limit_stops_and_still_returns_a_plan():
     r = refine(s, settings=RefinerSettings(time_limit_s=0.0))
     assert r.status in (SolverStatus.TIME_LIMIT, SolverStatus.INFEASIBLE)
     assert r.states.shape == (10, 11, 4)
+    # The final phase obeys the limit too (up to 12 solves without it): past the deadline it stops at once.
+    assert sum("final" in h.osqp_status for h in r.history) == 0
+
+
+def test_time_limit_binds_the_final_phase_of_a_start_that_skips_the_loop():
+    s = sample("di2d-10", 1)
+    cold = refine(s)
+    # A clear start goes straight to the final phase, where only the time limit can stop it early; the start
+    # itself is then the plan.
+    r = refine(s, cold.states, cold.controls, settings=RefinerSettings(time_limit_s=0.0))
+    assert r.message == "final phase stopped after 0.0 s" and r.status == SolverStatus.TIME_LIMIT
+    assert r.osqp_iterations == 0 and r.metrics.feasible
+    assert r.metrics.fuel == pytest.approx(cold.metrics.fuel, rel=1e-9)
