@@ -688,21 +688,22 @@ class Refiner:
         portfolio = states is not None and cfg.coarse_portfolio
         coarse = self._coarse_start(states, 0.25 if portfolio else 0.5) if states is None or cfg.warm_coarse else None
         origin = "the start" if states is not None else "the straight line"
+        paid = 0 if coarse is None else coarse.osqp_iterations  # ADMM iterations of every coarse solve
         if coarse is not None and portfolio:
             # A guess can lead to a worse local optimum than the straight line (pro-10: 4 % more fuel), and the
             # coarse plans' fuels rank the fine optima they lead to (in the same order on 12 of 12 pro-10 test
             # instances): solve the cold coarse problem too and keep the better plan.
             cold = self._coarse_start(None, 0.25)
-            if cold is not None and cold.metrics.fuel < coarse.metrics.fuel:
-                self._osqp_total += coarse.osqp_iterations  # the start's coarse solve was paid for too
-                coarse, origin = cold, "the straight line (it beat the start's)"
+            if cold is not None:
+                paid += cold.osqp_iterations
+                if cold.metrics.fuel < coarse.metrics.fuel:
+                    coarse, origin = cold, "the straight line (it beat the start's)"
         if coarse is not None:
             # Its controls, held over each coarse step, are an exact plan on this grid and a near-optimal start
             # (pro-10, 12 cold seeds: about 0.6x the time of the collision-free start, fuel 0.99x).
             u = np.repeat(coarse.controls, cfg.coarse_factor, axis=1).reshape(self.lay.n, -1)
-            self._osqp_total += coarse.osqp_iterations
-            self._history.append(IterationRecord(0, coarse.metrics.fuel, float("nan"), float("nan"),
-                                                 coarse.osqp_iterations,
+            self._osqp_total += paid
+            self._history.append(IterationRecord(0, coarse.metrics.fuel, float("nan"), float("nan"), paid,
                                                  f"coarse start from {origin}: T={coarse.controls.shape[1]}, "
                                                  f"{coarse.iterations} iterations, {coarse.status.value}"))
             return self._to_z(*self._rollout(u))

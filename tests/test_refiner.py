@@ -183,6 +183,9 @@ def test_a_long_horizon_warm_start_keeps_the_better_of_its_own_and_the_cold_coar
     assert r.history[0].fuel == pytest.approx(kept.metrics.fuel, rel=1e-12)
     assert ("beat the start's" in r.history[0].osqp_status) == (kept is cold)
     assert (kept is cold) == (start_of == "network")  # both branches are taken
+    # Both coarse solves count, whichever plan was kept.
+    assert r.history[0].osqp_iterations == own.osqp_iterations + cold.osqp_iterations
+    assert r.osqp_iterations == sum(h.osqp_iterations for h in r.history)
     off = refine(s, *start, settings=RefinerSettings(coarse_portfolio=False))
     assert off.history[0].fuel == pytest.approx(own.metrics.fuel, rel=1e-12)
 
