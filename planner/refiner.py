@@ -635,8 +635,8 @@ class Refiner:
         t_start = time.perf_counter()
         cfg = self.settings
         warm = states is not None
+        convex = self.scenario.n_agents == 1 and self.scenario.n_obstacles == 0  # no collision rows, ever
         if states is None:
-            convex = self.scenario.n_agents == 1 and self.scenario.n_obstacles == 0
             states, controls = (min_energy if convex else interpolation)(self.scenario)
         elif controls is None:
             controls = controls_from_states(self.scenario, states)
@@ -664,7 +664,7 @@ class Refiner:
         final_only = clear is not None and cfg.clear_start_final
         if final_only:
             z = self._to_z(clear[0], clear[1])
-        elif self.scenario.n_agents > 1 or self.scenario.n_obstacles > 0:
+        elif not convex:
             z = self._first_iterate(z, np.asarray(states, float) if warm else None)
         z = self._start_pattern(z)
         t_setup = time.perf_counter() - t_start

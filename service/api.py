@@ -209,10 +209,12 @@ v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_api_key)], responses=
 ops = APIRouter()
 
 
-def _warm(options: dict, guess: dict) -> bool:
-    """Refine from the guess only when it is the network's: the straight-line fallback is a worse start than
-    the refiner's own cold start (the collision-free optimum, or a coarse-grid plan)."""
-    return bool(options["warm_start"]) and guess.get("source") == "mlp"
+def _start(options: dict, guess: dict) -> tuple:
+    """(states, controls) to refine from: the guess only when it is the network's, since the straight-line
+    fallback is a worse start than the refiner's own cold start; else (None, None), the cold start."""
+    if options["warm_start"] and guess.get("source") == "mlp":
+        return guess["states"], guess["controls"]
+    return None, None
 
 
 @v1.post(
@@ -228,13 +230,14 @@ def _warm(options: dict, guess: dict) -> bool:
 )
 async def create_plan(request: Request) -> Response:
     svc, req, options, guess = await _admit(request, schemas.PlanRequest)
+    init_states, init_controls = _start(options, guess)
     scenario_doc = req.scenario.model_dump(mode="json")
     job = Job(
         id=new_id(),
         scenario=scenario_doc,
         options=options,
-        init_states=guess["states"] if _warm(options, guess) else None,
-        init_controls=guess["controls"] if _warm(options, guess) else None,
+        init_states=init_states,
+        init_controls=init_controls,
         guess_ms=guess["latency_ms"],
     )
     row = svc.jobs.submit(job, jsonio.dumps(guess), jsonio.dumps(scenario_doc))
@@ -363,12 +366,13 @@ async def post_guess(request: Request) -> Response:
 )
 async def post_solve(request: Request) -> Response:
     svc, req, options, guess = await _admit(request, schemas.SolveRequest)
+    init_states, init_controls = _start(options, guess)
     job = Job(
         id=new_id(),
         scenario=req.scenario.model_dump(mode="json"),
         options=options,
-        init_states=guess["states"] if _warm(options, guess) else None,
-        init_controls=guess["controls"] if _warm(options, guess) else None,
+        init_states=init_states,
+        init_controls=init_controls,
         guess_ms=guess["latency_ms"],
         persist=False,
     )
