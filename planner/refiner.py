@@ -111,6 +111,10 @@ class RefinerSettings:
     final_step_tol: float = 1e-7  # a polished final solve that moves the controls less than this ends the phase
     final_fuel_tol: float = 1e-4  # with collision rows: relative fuel change between final solves that ends the phase
     convex_fuel_tol: float = 1e-6  # ... and without collision rows
+    # After a failed polish the final phase stops polishing: on pro-10 it fails every time (40 of 40 solves; di2d-10
+    # 24 of 86, di2d-1 4 of 100) and costs a factorization each time (pro-10 started from the ground truth,
+    # 8 seeds: 0.84x the time, the same plans; di2d-1 and di2d-10: 0.98-1.0x).
+    repolish_after_failure: bool = False
     accept_polished: bool = False  # with collision rows, let the first polished final solve end the phase
     step_tol: float = 1e-2  # largest position change (units of L) that counts as converged
     fuel_tol: float = 3e-3  # relative fuel change that counts as converged
@@ -765,17 +769,19 @@ class Refiner:
         final_eps = cfg.final_eps if self._k_rows else cfg.convex_final_eps
         grown = True  # the final weights go in at the first solve and after every new setup
         vertex_of = None  # the iterate whose vertex was last tried
+        polish_ok = True  # (`repolish_after_failure`)
         for eps in final_eps:
             if self._deadline is not None and time.perf_counter() > self._deadline and (candidates or extra):
                 self._late = True  # the time limit binds here too, once there is a plan to return
                 break
             # Polishing costs a factorization; a loose first convex solve only shows the vertex its support.
-            self._qp.update_settings(eps_abs=eps, eps_rel=eps, polishing=eps < 1e-3)
+            self._qp.update_settings(eps_abs=eps, eps_rel=eps, polishing=eps < 1e-3 and polish_ok)
             self._relinearize(z, final=True, rho=self._final_rho() if grown else None)
             res = self._solve()
             if res.x is None or not np.all(np.isfinite(res.x)):
                 break
             step = float(np.abs(res.x[self._w_cols] - z[self._w_cols]).max())
+            polish_ok = polish_ok and (res.info.status_polish != -1 or cfg.repolish_after_failure)
             # Free of the trust region, a pair outside the pattern can come close: give it rows too.
             z, grown = self._grow_if_close(res.x)
             self._history.append(IterationRecord(len(self._history) + 1, self._fuel(z), self._max_slack(z), step,
