@@ -188,34 +188,3 @@ def test_warm_started_refinement_ends_feasible(models, family, k):
         # the ground truth's fuel with the 7020-instance network; the report's mean over 30 is 1.03x).
         slack = 1.10 if family == "pro-10" else 1.05
         assert res.metrics.fuel <= slack * split["fuel"][j] + 1e-12
-
-
-def test_overlap_penalty_is_the_squared_relative_overlap():
-    import torch
-
-    from planner.learning.train import _overlap_penalty
-
-    d, extra = 0.15, 0.1  # required agent distance; agent radius + clearance
-    head = {"n": 3, "nx": 4, "dim": 2, "collision_margin": 0.05, "d_agent": d, "obstacle_extra": extra}
-    pos = np.array([[[0.0, 0.0], [5.0, 5.0]], [[0.5 * d, 0.0], [-5.0, 5.0]], [[9.0, 9.0], [9.0, -9.0]]])  # (N, T-1, 2)
-    states = np.concatenate([pos, np.zeros_like(pos)], axis=-1).reshape(3, -1)  # one instance, agent-major rows
-    obstacle = np.array([[[5.0, 5.0 + 0.5 * (0.2 + extra), 0.2]]])  # radius 0.2, agent 0 half inside at t=2
-    got = _overlap_penalty(torch.tensor(states), torch.tensor(obstacle), head)
-    assert float(got) == pytest.approx(2 * (1.05 - 0.5) ** 2)  # one agent pair, one agent-obstacle pair
-    far = _overlap_penalty(torch.tensor(states), torch.tensor(obstacle[:, :0]), {**head, "d_agent": 1e-3})
-    assert float(far) == 0.0
-
-
-def test_ground_truth_plans_have_no_overlap_penalty():
-    import torch
-
-    from planner.learning.train import _overlap_penalty
-
-    split = load_test_split("di2d-10")
-    sc = sample("di2d-10", int(split["seed"][0]))
-    head = {"n": sc.n_agents, "nx": sc.nx, "dim": sc.dim, "collision_margin": 0.0, "d_agent": sc.agent_separation,
-            "obstacle_extra": sc.agent_radius + sc.clearance}
-    states = torch.tensor(split["states"][:20, :, 1:-1].astype(np.float64)).reshape(20 * sc.n_agents, -1)
-    assert float(_overlap_penalty(states, torch.zeros(20, 0, 3), head)) < 1e-8
-    shrunk = _overlap_penalty(states * 0.5, torch.zeros(20, 0, 3), head)  # agents squeezed together overlap
-    assert float(shrunk) > 0.01

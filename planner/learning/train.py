@@ -74,27 +74,6 @@ def _prepare(arrays: dict, sig: dict, residual: str | None, output: str) -> tupl
     return (u_gt - u_me).reshape(k, -1), aux
 
 
-def _overlap_penalty(states, obstacles, head: dict):
-    """Mean over instances of the summed squared relative overlaps of the interior positions: each agent pair
-    and agent-obstacle pair closer than (1 + margin) times its required distance adds
-    ((1 + margin) - distance / required)^2. states: (B * N, (T-1) * nx) torch rows, agent-major per instance;
-    obstacles: (B, M, dim + 1) centres and radii."""
-    import torch
-
-    n, nx, dim, m = head["n"], head["nx"], head["dim"], 1 + head["collision_margin"]
-    pos = states.reshape(-1, n, states.shape[-1] // nx, nx)[..., :dim]  # (B, N, T-1, dim)
-    total = pos.new_zeros(pos.shape[0])
-    if n > 1:
-        iu, ju = torch.triu_indices(n, n, 1)
-        dist = torch.linalg.vector_norm(pos[:, iu] - pos[:, ju], dim=-1)  # (B, P, T-1)
-        total = total + (torch.relu(m - dist / head["d_agent"]) ** 2).sum(dim=(1, 2))
-    if obstacles.shape[1]:
-        need = obstacles[:, :, dim] + head["obstacle_extra"]  # (B, M)
-        dist = torch.linalg.vector_norm(pos[:, :, None] - obstacles[:, None, :, None, :dim], dim=-1)  # (B, N, M, T-1)
-        total = total + (torch.relu(m - dist / need[:, None, :, None]) ** 2).sum(dim=(1, 2, 3))
-    return total.mean()
-
-
 def _loss_scale(rows: np.ndarray, width: int, dim: int) -> np.ndarray:
     """Per-entry std of per-agent rows (..., steps*width), floored per quantity (positions / velocities or
     control axes together) at 1e-3 of that quantity's largest std, so constant entries (e.g. z) stay finite."""
@@ -218,8 +197,6 @@ def fit(
         loss = torch.mean(((states - s_gt) / hs) ** 2) + torch.mean(((u - u_gt) / hu) ** 2)
         if head.get("fuel_weight"):
             loss = loss + head["fuel_weight"] * torch.mean(torch.abs(u)) / head["fuel_scale"]
-        if head.get("collision_weight"):
-            loss = loss + head["collision_weight"] * _overlap_penalty(states, aux["obs"][idx], head)
         return loss
 
     net = build_torch(x_tr.shape[1], y_tr.shape[1], list(hidden), dropout)
@@ -299,8 +276,6 @@ def train(
     save_model: bool = True,
     own_data: str = "split",
     fuel_weight: float = 0.0,
-    collision_weight: float = 0.0,
-    collision_margin: float = 0.05,
 ) -> dict:
     """Train a model for `family` from the dataset in `data_dir`; write it to `out_dir`; return its card.
 
@@ -311,10 +286,6 @@ def train(
     limit: use only the first `limit` attempted instances (dataset-size study).
     fuel_weight: output "controls" only; adds fuel_weight * mean|u| / mean|u_gt| to the loss (the optimum's
     own objective), which counters the fuel inflation of imitating bang-bang controls.
-    collision_weight: output "controls", structure "joint" only; adds collision_weight times the mean summed
-    squared relative overlap of the predicted interior positions (`_overlap_penalty`, required distances
-    times 1 + collision_margin), so that the network picks a side of each encounter instead of averaging
-    the optimum's two sides into a collision.
     own_data: "split" (70/15/15 by seed hash) or "test" (the family's own instances only test the model,
     which then trains on extra_data alone; for pro-10, whose cold solves cost minutes each).
     """
@@ -334,13 +305,9 @@ def train(
         raise ValueError("structure: per_agent needs an obstacle-free family")
     if output == "controls":
         residual = "min_energy"
-    if collision_weight and (output != "controls" or structure != "joint"):
-        raise ValueError("collision_weight: needs output 'controls' and structure 'joint'")
     split = split_of(arrays["seed"]) if own_data == "split" else np.full(len(arrays["seed"]), 2)
     x = arrays["features"]
     y, aux = _prepare(arrays, sig, residual, output)
-    if collision_weight:
-        aux["obs"] = x[:, n * n_agent_features(dim):].reshape(len(x), sig["n_obstacles"], dim + 1)
     parts = {s: (x[split == s], y[split == s], {k: v[split == s] for k, v in aux.items()}) for s in (0, 1, 2)}
     if structure == "per_agent":
         parts = {s: (*_per_agent(*parts[s][:2], n, dim), _aux_rows(parts[s][2])) for s in parts}
@@ -362,9 +329,7 @@ def train(
         tr_aux = parts[0][2]
         head = {"m": m, "p": proj, "s_std": _loss_scale(tr_aux["s_gt"], 2 * dim, dim),
                 "u_std": _loss_scale(tr_aux["u_gt"], dim, dim), "fuel_weight": fuel_weight,
-                "fuel_scale": float(np.abs(tr_aux["u_gt"]).mean()), "collision_weight": collision_weight,
-                "collision_margin": collision_margin, "n": n, "nx": sc.nx, "dim": dim,
-                "d_agent": sc.agent_separation, "obstacle_extra": sc.agent_radius + sc.clearance}
+                "fuel_scale": float(np.abs(tr_aux["u_gt"]).mean())}
     sizes = {k: int((split == s).sum()) for k, s in (("train", 0), ("val", 1), ("test", 2))}
     sizes["train_rows"] = int(len(parts[0][0]))
     sizes["val_rows"] = int(len(parts[1][0]))
@@ -408,9 +373,7 @@ def train(
             "loss": "MSE of the standardized targets (positions and velocities)" if output == "states" else
             "MSE of the standardized interior states (positions and velocities) + MSE of the standardized "
             "controls, through the fixed dynamics layer u = u_me + P delta, x = rollout(u)"
-            + (f" + {fuel_weight} * mean|u| / mean|u_gt|" if fuel_weight else "")
-            + (f" + {collision_weight} * mean summed squared relative overlap (margin {collision_margin})"
-               if collision_weight else ""),
+            + (f" + {fuel_weight} * mean|u| / mean|u_gt|" if fuel_weight else ""),
         },
         "normalization": {
             "inputs": "x_std = (x - norm.x_mean) / norm.x_std (tensors in model.safetensors; std 1 for constants)",
@@ -421,7 +384,7 @@ def train(
         "training": {
             "optimizer": "adam", "lr": lr, "batch_size": batch_size, "max_epochs": max_epochs,
             "patience": patience, "weight_decay": weight_decay, "seed": seed, "threads": threads,
-            "fuel_weight": fuel_weight, "collision_weight": collision_weight, "collision_margin": collision_margin,
+            "fuel_weight": fuel_weight,
             "epochs": hist["epochs"], "best_epoch": hist["best_epoch"], "stopped": hist["stopped"],
             "best_val_loss": hist["best_val"], "train_s": hist["train_s"],
             "loss_curve": {"train": [round(v, 6) for v in hist["train"]], "val": [round(v, 6) for v in hist["val"]]},
@@ -631,9 +594,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-minutes", type=float, default=30.0)
     ap.add_argument("--own-data", choices=["split", "test"], default="split")
     ap.add_argument("--fuel-weight", type=float, default=0.0)
-    ap.add_argument("--collision-weight", type=float, default=0.0,
-                    help="weight of the overlap penalty on the predicted positions (output controls, joint)")
-    ap.add_argument("--collision-margin", type=float, default=0.05)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     card = train(
@@ -643,7 +603,6 @@ def main(argv: list[str] | None = None) -> int:
         patience=args.patience, weight_decay=args.weight_decay, limit=args.limit, policy=args.accept,
         extra_data=[tuple(e.split("=", 1)) for e in args.extra_data], threads=args.threads, role=args.role,
         max_minutes=args.max_minutes, own_data=args.own_data, fuel_weight=args.fuel_weight,
-        collision_weight=args.collision_weight, collision_margin=args.collision_margin,
         command="planner train " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])),
     )
     print(json.dumps(card["metrics"], indent=2))
