@@ -35,7 +35,8 @@ Phases:
    the penalized problem) hands over to the final phase; max_iterations otherwise. Without collision rows
    there is no loop.
 3. Final phase: slacks pinned to zero (hard constraints), no trust region, a lighter proximal term, a tighter
-   tolerance and polishing; each solve is relinearized at the one before (proximal-point steps), until a
+   tolerance and polishing (until a polish fails: on long horizons it always does, at a factorization each
+   time); each solve is relinearized at the one before (proximal-point steps), until a
    polished solution stops moving or a feasible plan's fuel settles. Without collision rows its limit is the
    LP optimum, reached at 1e-5; with them, many cheap steps at 1e-4 reach the local optimum sooner.
 
