@@ -117,22 +117,9 @@ def _baseline_cached(model: str, dim: int, mean_motion: float | None, dt: float,
         return phi0, phit
     if kind != "min_energy":
         raise ValueError(f"baseline: unknown {kind!r}")
-    a, b = _discrete_cached(model, dim, mean_motion, dt)
-    g = control_to_final(a, b, t)  # (nx, T nu)
-    g_pinv = np.linalg.pinv(g)  # (T nu, nx)
-    a_pow = [np.eye(nx)]
-    for _ in range(t):
-        a_pow.append(a @ a_pow[-1])
-    # controls u = g_pinv (xT - A^T x0): linear in (x0, xT); roll out both parts.
-    u_from_x0 = -(g_pinv @ a_pow[t]).reshape(t, dim, nx)
-    u_from_xt = g_pinv.reshape(t, dim, nx)
-    phi0 = np.zeros((t + 1, nx, nx))
-    phit = np.zeros((t + 1, nx, nx))
-    phi0[0] = np.eye(nx)
-    for k in range(t):
-        phi0[k + 1] = a @ phi0[k] + b @ u_from_x0[k]
-        phit[k + 1] = a @ phit[k] + b @ u_from_xt[k]
-    return phi0, phit
+    # x(t) = phi0[t] x0 + psi[t] u_me with u_me = k_me [x0; xT]: linear in (x0, xT).
+    k_me, _, phi0, psi = _control_cached(model, dim, mean_motion, dt, horizon)
+    return phi0 + psi @ k_me[:, :nx], psi @ k_me[:, nx:]
 
 
 def baseline_maps(sig: dict, kind: str = "min_energy") -> tuple[np.ndarray, np.ndarray]:
