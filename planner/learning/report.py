@@ -35,7 +35,7 @@ HYBRID_N = {"di2d-1": 100, "di2d-10": 40, "pro-1": 100, "pro-10": 30}
 NOTES = {
     "pro-10": "Note: the pro-10 ground truth is the refiner's cold-start plan, a local optimum of a nonconvex "
     "problem, and different starts reach different local optima (a few percent apart in fuel). Three networks: "
-    "pro-10-joint (ours, default: one network over all ten deputies, trained on 20000 pro-10 instances, seeds "
+    "pro-10-joint (ours, default: one network over all ten deputies, trained on 30000 pro-10 instances, seeds "
     "1000 on, disjoint from the test split, solved by the refiners of 2026-12-15); pro-10-paper (the paper's "
     "architecture on the same data); pro-10-per-agent (ours, one network shared by the deputies, trained on "
     "pro-1 data: it plans each deputy's own transfer and ignores the others, so its plans collide). The test "
@@ -45,11 +45,11 @@ NOTES = {
     "alone, the plans land in worse local optima than the cold start's (about 4 % more fuel), so a warm start "
     "also solves the cold coarse problem and keeps the coarse plan with less fuel (the coarse fuels rank the "
     "fine optima): less fuel than the cold start, but both coarse solves count in its time. Starting from the "
-    "ground truth itself takes about half the cold time, so no guess can meet the 0.5x target with this "
-    "refiner. The joint network trained on 7020 instances did the same as on 20000 (test position RMSE 6.06 "
-    "against 6.03 m, network fuel 0.936x against 0.935x the ground truth's). The pro-10 data is 20000 "
-    "instances against the paper's 30k: a cold solve takes about 0.9 s (median; 1.2 s mean) on this 2-core "
-    "machine, so 30k takes about 3.5 hours with both cores; two sessions gave datagen 45 minutes and 1 h 46 min.",
+    "ground truth itself takes about half the cold time: the fine-grid final phase, which every start runs, "
+    "is the floor. More data barely moves the joint network: on its data's own test split, position RMSE "
+    "6.06 m (7020 instances), 6.03 m (20000) and 6.05 m (30000), network fuel 0.936x, 0.935x and 0.936x the "
+    "ground truth's. The 30000 instances (the paper's size) took four sessions of datagen, about 4 h 15 min "
+    "in all, resumed in place.",
 }
 # Families whose cold solves cost minutes: the cold side of the hybrid table is the datagen record.
 COLD_RECORDED: tuple[str, ...] = ()  # e.g. ("pro-10",) when its cold solves are too slow to repeat
