@@ -1,0 +1,36 @@
+"""Hybrid warm-start planner for spacecraft swarms: a learned guess refined by sequential convex programming.
+
+The public API, in the order of a plan's life:
+
+    from planner import Scenario, sample, guess, refine, RefinerSettings, evaluate
+
+    scenario = sample("di2d-10", seed=0)          # or Scenario.model_validate(json_dict)
+    g = guess(scenario)                           # the network's instant plan (or the straight line)
+    result = refine(scenario, g.states, g.controls, RefinerSettings(time_limit_s=5.0))
+    result.status, result.metrics.fuel, evaluate(scenario, result.states, result.controls).feasible
+
+Modules inside the package import from each other's modules, never from this one.
+"""
+
+from planner.families import FAMILIES, sample
+from planner.guess import Guess, guess
+from planner.metrics import Metrics, evaluate
+from planner.refiner import IterationRecord, RefineResult, RefinerSettings, SolverStatus, refine
+from planner.scenario import Limits, Scenario, load_scenario
+
+__all__ = [
+    "FAMILIES",
+    "Guess",
+    "IterationRecord",
+    "Limits",
+    "Metrics",
+    "RefineResult",
+    "RefinerSettings",
+    "Scenario",
+    "SolverStatus",
+    "evaluate",
+    "guess",
+    "load_scenario",
+    "refine",
+    "sample",
+]
