@@ -9,7 +9,7 @@ import time
 import httpx
 import numpy as np
 import pytest
-from cases import heavy, small
+from tests.cases import heavy, small
 
 from planner.families import sample
 from planner.guess import interpolation

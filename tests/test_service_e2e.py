@@ -13,7 +13,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from cases import heavy, small
+from tests.cases import heavy, small
 
 from planner.families import sample
 
