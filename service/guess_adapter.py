@@ -9,6 +9,7 @@ The library's guess is called with ``model_dir=`` or ``models=``, whichever its 
 from __future__ import annotations
 
 import inspect
+import sys
 import time
 from dataclasses import asdict, dataclass, field, is_dataclass
 from pathlib import Path
@@ -16,9 +17,11 @@ from typing import Any
 
 import numpy as np
 
-import planner.guess as library_guess
+import planner.guess  # noqa: F401  (the module; `planner.guess` the attribute is the public function)
 from planner.metrics import Metrics, evaluate
 from planner.scenario import Scenario
+
+library_guess = sys.modules["planner.guess"]
 
 INTERPOLATION_CARD = {
     "name": "interpolation",
