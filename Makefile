@@ -1,16 +1,17 @@
 # Two entry points (see README): `make serve` runs the service, `make test` runs the test suite.
-# Each creates or refreshes the virtualenv in .venv from pyproject.toml.
+# Each creates or refreshes the virtualenv in .venv from pyproject.toml, with every extra (dev, train, load);
+# serving alone needs none of them (`pip install .`).
 PYTHON ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: serve demo test lint bench venv clean container-test loadtest
+.PHONY: serve demo test lint docs bench venv clean container-test loadtest
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[dev,load]'
+	$(BIN)/python -m pip install -q -e '.[dev,train,load]'
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -26,6 +27,11 @@ test: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/python scripts/structure.py
+
+# Benchmark tables in docs/ are generated from bench/results/*.json.
+docs: $(STAMP)
+	if [ -f bench/tables.py ]; then $(BIN)/python bench/tables.py; else echo "docs: bench/tables.py not found"; fi
 
 bench: $(STAMP)
 	$(BIN)/python bench/solver.py

@@ -1,26 +1,19 @@
-# swarm-planner service image (multi-stage, CPU torch).
+# swarm-planner service image (multi-stage, no torch: the service runs its networks in numpy).
 #
 # Build context is the repository root:
 #   podman build -f docker/Dockerfile --format docker -t swarm-planner:local .
-# On the build machines (no registry, local wheels), see docker/README-container.md:
-#   --build-arg BASE_IMAGE=localhost/debian-bookworm:base -v /opt/wheels:/opt/wheels:ro \
+# On the build machines (no registry), see docker/README-container.md:
+#   --build-arg BASE_IMAGE=localhost/debian-bookworm:base \
 #   -v /etc/ssl/certs/ca-certificates.crt:/etc/host-ca.crt:ro -v PIPCONF:/etc/pip.conf:ro
 #
 # Both stages start FROM the same BASE_IMAGE so the venv's python symlink
 # (/usr/bin/python3 on Debian, /usr/local/bin/python3 on python:3.11-slim) is valid in the final image.
-# The base must provide Python 3.11 with the venv module (the torch CPU wheel is cp311).
+# The base must provide Python 3.11 with the venv module.
 
 ARG BASE_IMAGE=python:3.11-slim
 
 # ---------------------------------------------------------------- build stage
 FROM ${BASE_IMAGE} AS build
-
-# Torch CPU build. If a folder with a torch wheel is mounted at /opt/wheels it is used
-# (PIP_FIND_LINKS) and TORCH_INDEX_URL is not contacted; otherwise pip uses TORCH_INDEX_URL
-# as an extra index (PyTorch's CPU index by default). PyPI alone would serve the CUDA build.
-ARG TORCH_VERSION=2.13.0
-ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
-ARG WHEEL_DIR=/opt/wheels
 
 ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_NO_CACHE_DIR=1 \
@@ -30,30 +23,18 @@ ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
 RUN python3 -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
 
-# 1) torch alone: the heaviest layer, changes only with TORCH_VERSION.
-RUN set -eu; \
-    if ls "${WHEEL_DIR}"/torch-"${TORCH_VERSION}"+cpu-*.whl >/dev/null 2>&1; then \
-        echo "torch: using local wheel from ${WHEEL_DIR}"; \
-        export PIP_FIND_LINKS="${WHEEL_DIR}"; set --; \
-    elif [ -n "${TORCH_INDEX_URL}" ]; then \
-        echo "torch: using index ${TORCH_INDEX_URL}"; set -- --extra-index-url "${TORCH_INDEX_URL}"; \
-    else set --; fi; \
-    pip install "$@" "torch==${TORCH_VERSION}+cpu"; \
-    python -c 'import torch; print("torch", torch.__version__)'
-
-# 2) the remaining runtime dependencies, read from pyproject.toml (changes only with pyproject).
+# 1) the runtime dependencies, read from pyproject.toml (this layer changes only with pyproject).
 COPY pyproject.toml /src/pyproject.toml
 RUN set -eu; \
-    python -c 'import tomllib; deps = tomllib.load(open("/src/pyproject.toml", "rb"))["project"]["dependencies"]; print("\n".join(d for d in deps if not d.replace(" ", "").startswith("torch")))' \
+    python -c 'import tomllib; print("\n".join(tomllib.load(open("/src/pyproject.toml", "rb"))["project"]["dependencies"]))' \
         > /tmp/requirements.txt; \
     cat /tmp/requirements.txt; \
-    if [ -d "${WHEEL_DIR}" ]; then export PIP_FIND_LINKS="${WHEEL_DIR}"; fi; \
     pip install -r /tmp/requirements.txt
 
-# 3) the project itself (no dependency resolution: everything is already installed).
+# 2) the project itself with its shipped models (package data), no dependency resolution.
 #    README.md is optional in the context (pyproject names it; a stub is written when absent).
-#    Slimming (about 250 MB): torch's C++ headers, cmake files, C++ test binaries (torch/test, torch/bin
-#    except torch_shm_manager), the packages' own test suites, and pip/setuptools (the venv is read-only).
+#    Slimming: the dependencies' own test suites, and pip/setuptools (the venv is read-only at run time).
+#    Model files are made world-readable: the service runs as uid 10001 and training writes them 0600.
 COPY pyproject.toml README.md* /src/
 COPY planner/ /src/planner/
 COPY service/ /src/service/
@@ -62,12 +43,11 @@ RUN set -eu; \
     pip install --no-deps /src; \
     pip check; \
     sp="$(python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"; \
-    rm -rf "$sp/torch/include" "$sp/torch/share/cmake" "$sp/torch/test"; \
-    find "$sp/torch/bin" -mindepth 1 ! -name torch_shm_manager -exec rm -rf {} +; \
-    find "$sp" -depth -type d -name tests ! -path "$sp/torch/*" -exec rm -rf {} +; \
+    find "$sp" -depth -type d -name tests -exec rm -rf {} +; \
     python -m pip uninstall -q -y pip setuptools wheel 2>/dev/null || true; \
     rm -rf "$sp"/_distutils_hack "$sp"/distutils-precedence.pth; \
-    python -c 'import planner, service.app, torch, numpy, scipy, osqp, fastapi, uvicorn, matplotlib, prometheus_client, orjson, threadpoolctl, safetensors; print("ok", torch.__version__)'
+    chmod -R a+rX,go-w "$sp/planner/models"; \
+    python -c 'import sys, planner, service.app; from planner.guess import load_models; assert "torch" not in sys.modules; print("models", len(load_models()))'
 
 # ---------------------------------------------------------------- final stage
 FROM ${BASE_IMAGE} AS final
@@ -83,14 +63,10 @@ RUN set -eu; \
     mkdir -p /app /data; chown planner:planner /data
 
 COPY --from=build /opt/venv /opt/venv
-# shipped trained models (the folder must exist in the build context). The training code writes
-# model.safetensors with mode 0600 (atomic temp-file write); the service runs as uid 10001, so make
-# everything world-readable (read-only: owned by root).
-COPY --chown=root:root models/ /app/models/
-RUN chmod -R a+rX,go-w /app/models
 
-# Service settings (pydantic-settings, prefix PLANNER_). PLANNER_API_KEY is deliberately unset:
-# pass it at run time (-e PLANNER_API_KEY=...) to enable key checks.
+# Service settings (pydantic-settings, prefix PLANNER_). The guess models ship inside the package
+# (PLANNER_MODEL_DIR overrides them). PLANNER_API_KEY is deliberately unset: pass it at run time
+# (-e PLANNER_API_KEY=...) to enable key checks.
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
@@ -102,7 +78,6 @@ ENV PATH=/opt/venv/bin:$PATH \
     PLANNER_QUEUE_SIZE=64 \
     PLANNER_STORE_PATH=/data/jobs.sqlite \
     PLANNER_RESULT_TTL_S=3600 \
-    PLANNER_MODEL_DIR=/app/models \
     PLANNER_MAX_AGENTS=50 \
     PLANNER_MAX_HORIZON=400 \
     PLANNER_MAX_BODY_BYTES=1000000

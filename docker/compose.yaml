@@ -13,7 +13,6 @@ services:
       dockerfile: docker/Dockerfile
       args:
         BASE_IMAGE: ${BASE_IMAGE:-python:3.11-slim}
-        TORCH_INDEX_URL: ${TORCH_INDEX_URL:-https://download.pytorch.org/whl/cpu}
     ports:
       - "127.0.0.1:${PLANNER_HOST_PORT:-8000}:8000"
     environment:
@@ -23,7 +22,6 @@ services:
       - PLANNER_QUEUE_SIZE=${PLANNER_QUEUE_SIZE:-64}
       - PLANNER_STORE_PATH=/data/jobs.sqlite
       - PLANNER_RESULT_TTL_S=${PLANNER_RESULT_TTL_S:-3600}
-      - PLANNER_MODEL_DIR=/app/models
       - PLANNER_MAX_AGENTS=${PLANNER_MAX_AGENTS:-50}
       - PLANNER_MAX_HORIZON=${PLANNER_MAX_HORIZON:-400}
       - PLANNER_MAX_BODY_BYTES=${PLANNER_MAX_BODY_BYTES:-1000000}

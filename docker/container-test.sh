@@ -37,10 +37,6 @@ if [[ "${SKIP_BUILD:-0}" != 1 ]]; then
     if [[ -r /etc/ssl/certs/ca-certificates.crt ]]; then
         build_args+=(-v /etc/ssl/certs/ca-certificates.crt:/etc/host-ca.crt:ro -v "$HERE/pip.conf:/etc/pip.conf:ro")
     fi
-    # local CPU torch wheel
-    if compgen -G "/opt/wheels/torch-*.whl" >/dev/null; then
-        build_args+=(-v /opt/wheels:/opt/wheels:ro)
-    fi
     log "building $IMAGE (base $BASE_IMAGE)"
     t0=$(date +%s)
     nice -n 10 podman build "${build_args[@]}" "$ROOT" >/tmp/container-test-build.$$.log 2>&1 || {

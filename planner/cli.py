@@ -161,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("solve", help="refine a plan for a scenario")
     s.add_argument("scenario")
     s.add_argument("--init", default="interpolation", help="interpolation (the refiner's cold start) | mlp | PLAN.json")
-    s.add_argument("--models", default="models", help="model directory for --init mlp")
+    s.add_argument("--models", default=None, help="model directory for --init mlp (default: the shipped models)")
     s.add_argument("--max-iterations", type=int, default=40)
     s.add_argument("--timeout", type=float, default=None, help="seconds")
     s.add_argument("-o", "--output", default="-")

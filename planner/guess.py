@@ -21,7 +21,7 @@ from planner.dynamics import discrete, horizon_maps
 from planner.metrics import Metrics, evaluate
 from planner.scenario import Scenario
 
-DEFAULT_MODEL_DIR = Path(__file__).resolve().parents[1] / "models"
+DEFAULT_MODEL_DIR = Path(__file__).resolve().parent / "models"  # package data: ships with the package
 
 
 def interpolation(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:

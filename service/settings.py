@@ -7,6 +7,7 @@ import os
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from planner.guess import DEFAULT_MODEL_DIR
 from planner.scenario import Limits
 
 
@@ -29,7 +30,7 @@ class Settings(BaseSettings):
     max_horizon: int = Field(400, ge=1)
     max_obstacles: int = Field(50, ge=0)
     max_body_bytes: int = Field(1_000_000, ge=1024, description="larger request bodies answer 413")
-    model_dir: str = Field("models", description="folder with the trained guess models")
+    model_dir: str = Field(str(DEFAULT_MODEL_DIR), description="folder with the trained guess models")
     api_key: SecretStr | None = Field(None, description="when set, every /v1 call needs it (X-API-Key or Bearer)")
     job_timeout_s: float = Field(120.0, gt=0, description="default and largest per-plan refinement timeout")
     max_wait_s: float = Field(30.0, ge=0, description="cap on GET /v1/plans/{id}?wait=")

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from planner.families import sample
-from planner.guess import controls_from_states, guess, interpolation, load_models
+from planner.guess import DEFAULT_MODEL_DIR, controls_from_states, guess, interpolation, load_models
 from planner.learning import datagen
 from planner.learning.features import (
     boundary_from_features,
@@ -28,7 +28,7 @@ from planner.refiner import refine
 from planner.scenario import Scenario
 
 ROOT = Path(__file__).resolve().parents[1]
-MODELS = ROOT / "models"
+MODELS = DEFAULT_MODEL_DIR
 FAMILIES = ("di2d-1", "di2d-10", "pro-1", "pro-10")
 
 
