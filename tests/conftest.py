@@ -1,0 +1,58 @@
+"""Shared fixtures: small hand-made scenarios with known answers and sampled scenarios of every family."""
+
+import pytest
+
+from planner import FAMILIES, Scenario, load_scenario, sample
+from tests.cases import at_rest
+
+# Mean motion of a 500 km circular orbit (rad/s), the paper's PRO cases.
+LEO_MEAN_MOTION = 0.001131
+
+
+@pytest.fixture
+def single_di() -> Scenario:
+    """One 2-D double-integrator agent from (0, 0) to (1, 1), rest to rest, T = 10, dt = 1, no obstacles.
+    u_max = 0.2 leaves the bang-coast-bang optimum (1/9 per axis) unsaturated."""
+    return load_scenario({"dt": 1.0, "horizon": 10, "u_max": 0.2, "agent_radius": 0.05, "clearance": 0.05,
+                          "agents": at_rest(((0, 0), (1, 1)))})
+
+
+@pytest.fixture
+def single_cwh() -> Scenario:
+    """One CWH deputy from 40 m radial to 30 m along-track of the chief, rest to rest, over a quarter orbit."""
+    return load_scenario({"dynamics": {"model": "cwh", "mean_motion": LEO_MEAN_MOTION}, "dt": 60.0, "horizon": 23,
+                          "u_max": 0.01, "agent_radius": 5.0, "clearance": 5.0,
+                          "agents": at_rest(((40, 0, 0), (0, 30, 5)))})
+
+
+@pytest.fixture
+def head_on_swap() -> Scenario:
+    """Two 2-D agents swapping ends of a unit segment along x: the straight lines meet head-on at t = T/2."""
+    return load_scenario({"dt": 1.0, "horizon": 10, "u_max": 0.2, "agent_radius": 0.05, "clearance": 0.05,
+                          "agents": at_rest(((0, 0), (1, 0)), ((1, 0), (0, 0)))})
+
+
+@pytest.fixture
+def di3d() -> Scenario:
+    """Two 3-D double-integrator agents, one obstacle off their paths."""
+    return load_scenario({"dynamics": {"model": "double_integrator", "dim": 3}, "dt": 0.5, "horizon": 12,
+                          "u_max": 0.5, "agent_radius": 0.05, "clearance": 0.05,
+                          "agents": at_rest(((0, 0, 0), (1, 1, 1)), ((1, 0, 0), (0, 1, 1))),
+                          "obstacles": [{"center": [0.5, -0.5, 0.5], "radius": 0.1}]})
+
+
+@pytest.fixture(params=sorted(FAMILIES))
+def family(request) -> str:
+    """Each of the paper's four families by name."""
+    return request.param
+
+
+@pytest.fixture(params=[0, 1, 7])
+def seed(request) -> int:
+    return request.param
+
+
+@pytest.fixture
+def sampled(family: str, seed: int) -> Scenario:
+    """The scenario of `family` drawn with `seed` (every family and seed combination)."""
+    return sample(family, seed)
