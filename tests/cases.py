@@ -3,7 +3,7 @@
 import numpy as np
 
 from planner.families import sample
-from planner.scenario import Scenario, load_scenario
+from planner.scenario import load_scenario
 
 
 def small(seed: int = 1) -> dict:
@@ -38,11 +38,6 @@ def scenario_dict(**changes) -> dict:
 def at_rest(*points) -> list[dict]:
     """Agents from and to rest: at_rest((start, goal), ...) with positions of any dimension."""
     return [{"start": [*p, *[0.0] * len(p)], "goal": [*q, *[0.0] * len(q)]} for p, q in points]
-
-
-def with_dt(scenario: Scenario, dt: float, horizon: int | None = None) -> Scenario:
-    """The scenario on another time grid (same dynamics, boundary states and geometry)."""
-    return scenario.model_copy(update={"dt": dt, "horizon": horizon or scenario.horizon})
 
 
 def cw_transition(n: float, t: float) -> np.ndarray:
