@@ -5,7 +5,7 @@ import pytest
 from scipy.integrate import quad_vec
 
 from planner import Scenario, sample
-from planner.dynamics import continuous, control_to_final, discrete, horizon_maps, rollout, rollout_maps
+from planner.dynamics import continuous, control_to_final, discrete, horizon_maps, rollout, rollout_maps, zoh
 from planner.scenario import CWH, DoubleIntegrator
 from tests.cases import cw_transition, step_by_step
 
@@ -26,8 +26,9 @@ def _jacobi(states: np.ndarray, n: float) -> np.ndarray:
 def test_double_integrator_zoh_is_the_kinematic_closed_form(dim, dt):
     a, b = discrete(_scenario(DoubleIntegrator(dim=dim), dt))
     eye = np.eye(dim)
-    np.testing.assert_allclose(a, np.block([[eye, dt * eye], [0 * eye, eye]]), rtol=1e-14, atol=1e-14)
-    np.testing.assert_allclose(b, np.vstack([dt**2 / 2 * eye, dt * eye]), rtol=1e-13, atol=1e-14)
+    tol = 1e-14 * max(1.0, dt)  # a few ulps of the largest entry
+    np.testing.assert_allclose(a, np.block([[eye, dt * eye], [0 * eye, eye]]), rtol=0, atol=tol)
+    np.testing.assert_allclose(b, np.vstack([dt**2 / 2 * eye, dt * eye]), rtol=0, atol=tol)
 
 
 @pytest.mark.parametrize("n", [0.0005, 0.001131, 0.01])
@@ -35,11 +36,32 @@ def test_double_integrator_zoh_is_the_kinematic_closed_form(dim, dt):
 def test_cwh_zoh_is_the_clohessy_wiltshire_transition_and_its_input_integral(n, dt):
     dyn = CWH(mean_motion=n)
     a, b = discrete(_scenario(dyn, dt))
-    np.testing.assert_allclose(a, cw_transition(n, dt), rtol=1e-10, atol=1e-10 * max(1.0, dt))
+    phi = cw_transition(n, dt)
+    np.testing.assert_allclose(a, phi, rtol=1e-10, atol=1e-12)
+    assert np.abs(a - phi).max() <= 1e-12 * np.abs(phi).max()
     _, bc = continuous(dyn)
     # B = int_0^dt Phi(dt - s) Bc ds, the response to a unit acceleration held over the step
     b_ref, _ = quad_vec(lambda s: cw_transition(n, dt - s) @ bc, 0, dt, epsabs=1e-14 * dt**2)
-    np.testing.assert_allclose(b, b_ref, rtol=1e-8, atol=1e-12 * dt**2)
+    np.testing.assert_allclose(b, b_ref, rtol=1e-8, atol=1e-10)
+    assert np.abs(b - b_ref).max() <= 1e-12 * np.abs(b_ref).max()
+
+
+@pytest.mark.parametrize("rate,dt", [(0.5, 0.1), (2.0, 1.0), (-0.3, 3.0)])
+def test_zoh_of_a_first_order_lag_is_its_exponential_closed_form(rate, dt):
+    # x' = -rate x + u: A = exp(-rate dt), B = (1 - exp(-rate dt)) / rate
+    a, b = zoh(np.array([[-rate]]), np.array([[1.0]]), dt)
+    assert a[0, 0] == pytest.approx(np.exp(-rate * dt), rel=1e-14)
+    assert b[0, 0] == pytest.approx((1 - np.exp(-rate * dt)) / rate, rel=1e-13)
+
+
+@pytest.mark.parametrize("t", [0.0, 100.0, 2000.0])
+def test_cwh_continuous_model_generates_the_clohessy_wiltshire_solution(t):
+    # Phi' = Ac Phi: the textbook solution solves the Hill equations written in Ac (central difference in time)
+    n, h = 0.001131, 1e-2
+    ac, bc = continuous(CWH(mean_motion=n))
+    rate = (cw_transition(n, t + h) - cw_transition(n, t - h)) / (2 * h)
+    np.testing.assert_allclose(rate, ac @ cw_transition(n, t), rtol=1e-6, atol=1e-12)
+    np.testing.assert_array_equal(bc, np.vstack([np.zeros((3, 3)), np.eye(3)]))
 
 
 def test_cwh_with_a_vanishing_mean_motion_is_the_3d_double_integrator():

@@ -5,7 +5,7 @@ import pytest
 
 from planner import Guess, evaluate, guess, load_scenario, sample
 from planner.dynamics import discrete
-from planner.guess import controls_from_states, interpolation, min_energy
+from planner.guess import controls_from_states, interpolation, load_models, min_energy, model_infos, single_thread
 
 DEFAULT_MODELS = {"di2d-1": "di2d-1", "di2d-10": "di2d-10-100k", "pro-1": "pro-1", "pro-10": "pro-10-joint"}
 
@@ -61,6 +61,32 @@ def test_a_named_baseline_model_is_used_when_it_matches():
     assert (g.source, g.model) == ("mlp", "di2d-1-paper")
     np.testing.assert_array_equal(g.states[:, 0], s.starts)
     np.testing.assert_allclose(g.controls, _lstsq_controls(s, g.states), rtol=0, atol=1e-12 * s.u_max)
+
+
+def test_model_infos_list_one_default_model_per_shipped_family():
+    infos = model_infos()
+    defaults = {i.family: i.name for i in infos if i.role == "default"}
+    assert defaults == DEFAULT_MODELS
+    for info in infos:
+        assert info.signature == info.card["signature"] and info.family == info.card["family"]
+    assert {i.name for i in infos} == {m.name for m in load_models()}
+
+
+def test_load_models_puts_each_familys_default_first_and_caches():
+    models = load_models()
+    assert load_models() is models
+    first = {}
+    for m in models:
+        first.setdefault(m.family, m)
+    assert {f: m.card.get("role") for f, m in first.items()} == dict.fromkeys(DEFAULT_MODELS, "default")
+    assert [m.name for m in load_models(reload=True)] == [m.name for m in models]
+
+
+def test_single_thread_limits_blas_to_one_thread():
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    with single_thread():
+        blas = [p for p in threadpoolctl.threadpool_info() if p["user_api"] == "blas"]
+        assert blas and all(p["num_threads"] == 1 for p in blas)
 
 
 def _assert_is_interpolation(s, g):

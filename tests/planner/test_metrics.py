@@ -151,6 +151,20 @@ def test_feasible_means_every_relative_violation_within_the_tolerance(excess, fe
     assert evaluate(scen, states, controls, tol=10 * FEASIBILITY_TOL).feasible
 
 
+def test_a_plan_with_a_missing_number_is_infeasible(single_di):
+    controls = np.zeros((1, single_di.horizon, 2))
+    states = _exact(single_di, controls)
+    states[0, 5, 0] = np.nan
+    assert not evaluate(single_di, states, controls).feasible
+
+
+def test_the_velocity_scale_is_the_mean_speed_of_the_longest_travel_or_the_largest_boundary_speed():
+    rest = load_scenario({"dt": 2.0, "horizon": 5, "agents": at_rest(((0, 0), (3, 4)))})
+    np.testing.assert_allclose(state_scale(rest), [5, 5, 0.5, 0.5])  # travel 5 in 10 s
+    fast = load_scenario({"dt": 2.0, "horizon": 5, "agents": [{"start": [0, 0, 0, -2], "goal": [3, 4, 0, 0]}]})
+    np.testing.assert_allclose(state_scale(fast), [5, 5, 2, 2])
+
+
 def test_pair_distances_equal_a_brute_force_loop():
     pos = np.random.default_rng(2).normal(size=(5, 4, 3))
     dist = pair_distances(pos)
