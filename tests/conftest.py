@@ -3,10 +3,8 @@
 import pytest
 
 from planner import FAMILIES, Scenario, load_scenario, sample
+from planner.scenario import DEFAULT_MEAN_MOTION
 from tests.cases import at_rest
-
-# Mean motion of a 500 km circular orbit (rad/s), the paper's PRO cases.
-LEO_MEAN_MOTION = 0.001131
 
 
 @pytest.fixture
@@ -20,7 +18,7 @@ def single_di() -> Scenario:
 @pytest.fixture
 def single_cwh() -> Scenario:
     """One CWH deputy from 40 m radial to 30 m along-track of the chief, rest to rest, over a quarter orbit."""
-    return load_scenario({"dynamics": {"model": "cwh", "mean_motion": LEO_MEAN_MOTION}, "dt": 60.0, "horizon": 23,
+    return load_scenario({"dynamics": {"model": "cwh", "mean_motion": DEFAULT_MEAN_MOTION}, "dt": 60.0, "horizon": 23,
                           "u_max": 0.01, "agent_radius": 5.0, "clearance": 5.0,
                           "agents": at_rest(((40, 0, 0), (0, 30, 5)))})
 

@@ -4,17 +4,10 @@ import numpy as np
 import pytest
 
 from planner import Guess, evaluate, guess, load_scenario, sample
-from planner.dynamics import discrete
 from planner.guess import controls_from_states, interpolation, load_models, min_energy, model_infos, single_thread
+from tests.cases import exact_rollout, lstsq_controls
 
 DEFAULT_MODELS = {"di2d-1": "di2d-1", "di2d-10": "di2d-10-100k", "pro-1": "pro-1", "pro-10": "pro-10-joint"}
-
-
-def _lstsq_controls(scenario, states):
-    """The least-squares fit of B u(t) to x(t+1) - A x(t), one step at a time (numpy's lstsq)."""
-    a, b = discrete(scenario)
-    return np.array([[np.linalg.lstsq(b, x1 - a @ x0, rcond=None)[0] for x0, x1 in zip(xs[:-1], xs[1:], strict=True)]
-                     for xs in states])
 
 
 @pytest.fixture
@@ -39,7 +32,7 @@ def test_the_guess_is_pinned_to_the_boundary_states(learned):
 
 def test_guess_controls_are_the_least_squares_fit_of_the_dynamics(learned):
     s, g = learned
-    np.testing.assert_allclose(g.controls, _lstsq_controls(s, g.states), rtol=0, atol=1e-12 * s.u_max)
+    np.testing.assert_allclose(g.controls, lstsq_controls(s, g.states), rtol=0, atol=1e-12 * s.u_max)
 
 
 def test_default_networks_predict_plans_that_obey_the_dynamics(learned):
@@ -60,7 +53,7 @@ def test_a_named_baseline_model_is_used_when_it_matches():
     g = guess(s, model="di2d-1-paper")
     assert (g.source, g.model) == ("mlp", "di2d-1-paper")
     np.testing.assert_array_equal(g.states[:, 0], s.starts)
-    np.testing.assert_allclose(g.controls, _lstsq_controls(s, g.states), rtol=0, atol=1e-12 * s.u_max)
+    np.testing.assert_allclose(g.controls, lstsq_controls(s, g.states), rtol=0, atol=1e-12 * s.u_max)
 
 
 def test_model_infos_list_one_default_model_per_shipped_family():
@@ -129,14 +122,12 @@ def test_interpolation_runs_straight_from_start_to_goal_at_constant_pace(sampled
     for k in range(t + 1):
         np.testing.assert_allclose(states[:, k], sampled.starts + k / t * (sampled.goals - sampled.starts),
                                    rtol=1e-12, atol=1e-12 * np.abs(sampled.goals).max())
-    np.testing.assert_allclose(controls, _lstsq_controls(sampled, states), rtol=0, atol=1e-12 * sampled.u_max)
+    np.testing.assert_allclose(controls, lstsq_controls(sampled, states), rtol=0, atol=1e-12 * sampled.u_max)
 
 
 def test_controls_from_states_recovers_the_controls_of_an_exact_rollout(di3d):
-    from planner.dynamics import rollout
-
     u = np.random.default_rng(0).uniform(-di3d.u_max, di3d.u_max, (di3d.n_agents, di3d.horizon, di3d.nu))
-    states = rollout(*discrete(di3d), di3d.starts, u)
+    states = exact_rollout(di3d, u)
     np.testing.assert_allclose(controls_from_states(di3d, states), u, rtol=0, atol=1e-12)
 
 

@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 
 from planner import Metrics, evaluate, load_scenario
-from planner.dynamics import discrete, rollout
 from planner.metrics import FEASIBILITY_TOL, obstacle_distances, pair_distances, state_scale
-from tests.cases import at_rest
+from tests.cases import at_rest, exact_rollout
 
 SCEN = load_scenario(
     {
@@ -23,14 +22,8 @@ SCEN = load_scenario(
 
 
 def bang_bang():
-    a, b = discrete(SCEN)
     controls = np.array([[[1.0, 0.0], [-1.0, 0.0]]])  # accelerate, then brake: 0.5 + 0.5 m
-    return rollout(a, b, SCEN.starts, controls), controls
-
-
-def _exact(scenario, controls):
-    """The exact rollout of controls (N, T, nu) from the scenario's starts."""
-    return rollout(*discrete(scenario), scenario.starts, controls)
+    return exact_rollout(SCEN, controls), controls
 
 
 def test_bang_bang_plan_is_feasible_with_known_fuel():
@@ -58,7 +51,7 @@ def test_each_violation_is_measured():
 def test_fuel_is_the_l1_norm_of_thrust_times_dt(di3d):
     rng = np.random.default_rng(5)
     controls = rng.uniform(-di3d.u_max, di3d.u_max, (di3d.n_agents, di3d.horizon, di3d.nu))
-    m = evaluate(di3d, _exact(di3d, controls), controls)
+    m = evaluate(di3d, exact_rollout(di3d, controls), controls)
     per_agent = [sum(abs(c) for step in controls[i] for c in step) * di3d.dt for i in range(di3d.n_agents)]
     assert m.fuel_per_agent == pytest.approx(per_agent, rel=1e-12)
     assert m.fuel == pytest.approx(sum(per_agent), rel=1e-12)
@@ -68,7 +61,7 @@ def test_fuel_of_hand_written_burns(single_di):
     controls = np.zeros((1, single_di.horizon, 2))
     controls[0, 0] = [0.1, -0.05]  # |0.1| + |-0.05|
     controls[0, 9] = [-0.1, 0.2]  # |-0.1| + |0.2|
-    assert evaluate(single_di, _exact(single_di, controls), controls).fuel == pytest.approx(0.45 * single_di.dt)
+    assert evaluate(single_di, exact_rollout(single_di, controls), controls).fuel == pytest.approx(0.45 * single_di.dt)
 
 
 def test_collision_shortfall_between_agents():
@@ -118,7 +111,7 @@ def test_obstacle_shortfall_is_reported_raw_and_relative(di3d):
 def test_control_excess_is_measured_above_u_max_only(single_di):
     controls = np.zeros((1, single_di.horizon, 2))
     controls[0, 3] = [-1.5 * single_di.u_max, 0.9 * single_di.u_max]
-    m = evaluate(single_di, _exact(single_di, controls), controls)
+    m = evaluate(single_di, exact_rollout(single_di, controls), controls)
     assert m.violations.control == pytest.approx(0.5 * single_di.u_max)
     assert m.relative_violations.control == pytest.approx(0.5)
     assert m.violations.dynamics < 1e-15
@@ -129,7 +122,7 @@ def test_a_perturbed_state_shows_as_a_dynamics_residual_relative_to_the_position
     assert state_scale(scen)[0] == pytest.approx(2.0)  # the travel, the largest length in the scenario
     controls = np.zeros((1, 4, 2))
     controls[0, 0, 0], controls[0, -1, 0] = 2 / 3, -2 / 3  # bang-coast-bang: 2 / (T - 1) per unit length
-    states = _exact(scen, controls)
+    states = exact_rollout(scen, controls)
     np.testing.assert_allclose(states[0, -1], scen.goals[0], atol=1e-12)
     assert evaluate(scen, states, controls).feasible
     states[0, 2, 1] += 1e-3  # a position off the trajectory at an interior step
@@ -153,7 +146,7 @@ def test_feasible_means_every_relative_violation_within_the_tolerance(excess, fe
 
 def test_a_plan_with_a_missing_number_is_infeasible(single_di):
     controls = np.zeros((1, single_di.horizon, 2))
-    states = _exact(single_di, controls)
+    states = exact_rollout(single_di, controls)
     states[0, 5, 0] = np.nan
     assert not evaluate(single_di, states, controls).feasible
 
@@ -196,7 +189,7 @@ def test_min_agent_distance_is_the_closest_approach_over_all_pairs_and_steps(sam
 
 def test_an_exact_rollout_of_bounded_controls_has_no_dynamics_or_control_violation(sampled):
     u = np.random.default_rng(6).uniform(-sampled.u_max, sampled.u_max, (sampled.n_agents, sampled.horizon, sampled.nu))
-    m = evaluate(sampled, _exact(sampled, u), u)
+    m = evaluate(sampled, exact_rollout(sampled, u), u)
     assert m.relative_violations.dynamics < 1e-12 and m.violations.control == 0.0
 
 

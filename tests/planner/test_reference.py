@@ -9,10 +9,10 @@ import scipy.sparse as sp
 from scipy.optimize import linprog
 
 from planner import evaluate, load_scenario, sample
-from planner.dynamics import discrete, rollout
+from planner.dynamics import discrete
 from planner.guess import interpolation
 from planner.reference import close_pairs, cvxpy_scp, cvxpy_subproblem, lp_optimum
-from tests.cases import at_rest
+from tests.cases import at_rest, exact_rollout
 
 # Clarabel's default gap and feasibility tolerances are loose for an exact reference on metre-scale CWH problems;
 # tighter ones make its interior-point optimum agree with HiGHS's vertex.
@@ -78,7 +78,7 @@ def test_lp_optimum_of_a_rest_to_rest_transfer_is_bang_coast_bang(single_di):
     fuel, controls = lp_optimum(single_di)
     assert fuel == pytest.approx(_bang_coast_bang_fuel(single_di), rel=1e-9)  # 4/9
     assert fuel == pytest.approx(4 / 9, rel=1e-9)
-    states = rollout(*discrete(single_di), single_di.starts, controls)
+    states = exact_rollout(single_di, controls)
     m = evaluate(single_di, states, controls)
     assert m.feasible and m.fuel == pytest.approx(fuel, rel=1e-9)
 
