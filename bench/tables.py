@@ -84,7 +84,9 @@ def _source(path: Path, doc: dict[str, Any], date: str | None = None) -> str:
 
 
 def _sources(items: list[str]) -> str:
-    return "\n".join(f"Source: {s}." for s in items)
+    if len(items) == 1:
+        return f"Source: {items[0]}."
+    return "Sources:\n\n" + "\n".join(f"- {s}" for s in items)
 
 
 def _missing(path: Path, how: str) -> str:
@@ -217,12 +219,14 @@ def table_headline() -> str:
         rows.append(row)
     header = ["family", "converged and feasible", "refine, median (cold)", "speed-up vs cvxpy+OSQP",
               "refine from network guess: time vs cold", "fuel vs cold", "service plans/s"]
+    note = "–: not in the results files.\n\n" \
+        if any("–" in row for row in rows) else ""
     sources = [_source(p, d) for p, d in _solver_docs()]
     if paper.get("families"):
         sources.append(_source(PAPER_JSON, paper, _paper_date()))
     if service:
         sources.append(_source(RESULTS / "service_throughput.json", service))
-    return _table(header, rows) + "\n" + _sources(sources) + "\n"
+    return _table(header, rows) + "\n" + note + _sources(sources) + "\n"
 
 
 def _latency_row(label: str, run: dict[str, Any]) -> list[str]:
