@@ -1,8 +1,82 @@
-"""Scenarios shared by the tests."""
+"""Plain helpers shared by the tests: scenarios, scenario builders and closed-form references."""
 
-from planner import sample
+import numpy as np
+
+from planner.dynamics import discrete, rollout
+from planner.families import sample
+from planner.scenario import Scenario, load_scenario
 
 
 def small(seed: int = 1) -> dict:
     """A di2d-1 scenario (one agent, ten steps): refined in milliseconds."""
     return sample("di2d-1", seed).model_dump(mode="json")
+
+
+def heavy() -> dict:
+    """32 agents swapping through the centre: many seconds of refinement (17 s on the development machine on
+    2026-12-15; the 24 of before took 4.5 s by then, shorter than a 5 s long-poll), whatever the tuning."""
+    n = 32
+    ang = 2 * np.pi * np.arange(n) / n
+    agents = [{"start": [np.cos(a), np.sin(a), 0, 0], "goal": [-np.cos(a), -np.sin(a), 0, 0]} for a in ang]
+    return load_scenario({"horizon": 60, "dt": 0.5, "u_max": 0.5, "agent_radius": 0.05, "clearance": 0.05,
+                          "agents": agents}).model_dump(mode="json")
+
+
+def scenario_dict(**changes) -> dict:
+    """A valid 2-D double-integrator scenario as JSON data (two agents, no obstacles), with `changes` applied."""
+    base = {
+        "dynamics": {"model": "double_integrator", "dim": 2},
+        "dt": 1.0,
+        "horizon": 10,
+        "u_max": 0.1,
+        "agent_radius": 0.05,
+        "clearance": 0.05,
+        "agents": [{"start": [0, 0, 0, 0], "goal": [1, 1, 0, 0]}, {"start": [0.5, 0, 0, 0], "goal": [0, 1, 0, 0]}],
+        "obstacles": [],
+    }
+    return {**base, **changes}
+
+
+def at_rest(*points) -> list[dict]:
+    """Agents from and to rest: at_rest((start, goal), ...) with positions of any dimension."""
+    return [{"start": [*p, *[0.0] * len(p)], "goal": [*q, *[0.0] * len(q)]} for p, q in points]
+
+
+def cw_transition(n: float, t: float) -> np.ndarray:
+    """Clohessy-Wiltshire state-transition matrix Phi(t) (x radial, y along-track, z cross-track; mean motion n),
+    the textbook closed form of the unforced Hill equations."""
+    s, c = np.sin(n * t), np.cos(n * t)
+    return np.array(
+        [
+            [4 - 3 * c, 0, 0, s / n, 2 * (1 - c) / n, 0],
+            [6 * (s - n * t), 1, 0, -2 * (1 - c) / n, (4 * s - 3 * n * t) / n, 0],
+            [0, 0, c, 0, 0, s / n],
+            [3 * n * s, 0, 0, c, 2 * s, 0],
+            [-6 * n * (1 - c), 0, 0, -2 * s, 4 * c - 3, 0],
+            [0, 0, -n * s, 0, 0, c],
+        ]
+    )
+
+
+def step_by_step(a: np.ndarray, b: np.ndarray, x0: np.ndarray, controls: np.ndarray) -> np.ndarray:
+    """Reference rollout, one agent and one step at a time: x0 (N, nx), controls (N, T, nu) -> (N, T+1, nx)."""
+    out = []
+    for i in range(len(x0)):
+        xs = [np.array(x0[i], dtype=float)]
+        for u in controls[i]:
+            xs.append(a @ xs[-1] + b @ u)
+        out.append(xs)
+    return np.array(out)
+
+
+def exact_rollout(scenario: Scenario, controls: np.ndarray) -> np.ndarray:
+    """The states (N, T+1, nx) that controls (N, T, nu) produce from the scenario's starts."""
+    return rollout(*discrete(scenario), scenario.starts, controls)
+
+
+def lstsq_controls(scenario: Scenario, states: np.ndarray) -> np.ndarray:
+    """The least-squares fit of B u(t) to x(t+1) - A x(t), one agent and step at a time (numpy's lstsq):
+    states (N, T+1, nx) -> controls (N, T, nu)."""
+    a, b = discrete(scenario)
+    return np.array([[np.linalg.lstsq(b, x1 - a @ x0, rcond=None)[0] for x0, x1 in zip(xs[:-1], xs[1:], strict=True)]
+                     for xs in states])

@@ -64,6 +64,19 @@ def test_cwh_continuous_model_generates_the_clohessy_wiltshire_solution(t):
     np.testing.assert_array_equal(bc, np.vstack([np.zeros((3, 3)), np.eye(3)]))
 
 
+@pytest.mark.parametrize("dynamics", [DoubleIntegrator(dim=2), CWH(mean_motion=0.001131)], ids=["di", "cwh"])
+def test_steps_compose_a_step_of_twice_the_length_and_run_backwards_as_the_inverse(dynamics):
+    # x' = Ac x is time-invariant: Phi(dt) Phi(dt) = Phi(2 dt), Phi(-dt) = Phi(dt)^-1, and the held input adds
+    # B(2 dt) = Phi(dt) B(dt) + B(dt)
+    dt = 40.0
+    a, b = discrete(_scenario(dynamics, dt))
+    a2, b2 = discrete(_scenario(dynamics, 2 * dt))
+    np.testing.assert_allclose(a @ a, a2, rtol=1e-12, atol=1e-12 * np.abs(a2).max())
+    np.testing.assert_allclose(a @ b + b, b2, rtol=1e-12, atol=1e-12 * np.abs(b2).max())
+    back, _ = zoh(*continuous(dynamics), -dt)
+    np.testing.assert_allclose(back @ a, np.eye(a.shape[0]), atol=1e-12 * np.abs(a).max())
+
+
 def test_cwh_with_a_vanishing_mean_motion_is_the_3d_double_integrator():
     # the Coriolis and tidal terms are O(n dt) relative to the kinematic ones
     n, dt = 1e-12, 10.0

@@ -141,6 +141,20 @@ def test_a_subproblem_without_rows_is_the_lp_optimum(single_cwh):
     assert evaluate(single_cwh, states, controls).relative_violations.dynamics < 1e-6
 
 
+def test_subproblem_half_spaces_keep_every_listed_pair_apart():
+    # nu . (p_i - p_j) >= d with |nu| = 1 implies |p_i - p_j| >= d: the convexification is an inner approximation
+    s = sample("di2d-10", 3)
+    ref, _ = interpolation(s)
+    pairs, obstacles = close_pairs(s, ref, 1.5)
+    assert len(pairs) > 0
+    _, states, controls, status = cvxpy_subproblem(s, ref, pairs, obstacles, prox=1.0)
+    assert status == "optimal"
+    i, j, k = pairs.T
+    gaps = np.linalg.norm(states[i, k, :2] - states[j, k, :2], axis=1)
+    assert gaps.min() >= s.agent_separation * (1 - 1e-7)
+    assert evaluate(s, states, controls).relative_violations.dynamics < 1e-6
+
+
 def test_the_cvxpy_scp_baseline_is_feasible_and_no_cheaper_than_the_collision_free_optimum():
     s = sample("di2d-1", 0)
     result = cvxpy_scp(s, solver="CLARABEL")

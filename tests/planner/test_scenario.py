@@ -181,6 +181,12 @@ def test_malformed_json_is_a_validation_error():
     assert info.value.errors()[0]["type"] == "json_invalid"
 
 
+def test_the_schema_example_is_a_valid_scenario():
+    (example,) = Scenario.model_json_schema()["examples"]
+    s = load_scenario(example)
+    assert (s.n_agents, s.n_obstacles, s.dim) == (1, 1, 2)
+
+
 def test_defaults_fill_in_a_minimal_document():
     s = load_scenario({"agents": at_rest(((0, 0), (1, 1)))})
     assert s.dynamics.model == "double_integrator" and s.dim == 2
