@@ -48,12 +48,17 @@ def test_guess_metrics_are_the_metrics_of_its_plan(learned):
     assert set(g.to_dict()) == {"source", "family", "model", "latency_ms", "metrics", "message"}
 
 
-def test_a_named_baseline_model_is_used_when_it_matches():
-    s = sample("di2d-1", 2)
-    g = guess(s, model="di2d-1-paper")
-    assert (g.source, g.model) == ("mlp", "di2d-1-paper")
-    np.testing.assert_array_equal(g.states[:, 0], s.starts)
-    np.testing.assert_allclose(g.controls, lstsq_controls(s, g.states), rtol=0, atol=1e-12 * s.u_max)
+def test_every_shipped_model_gives_a_pinned_least_squares_guess_when_named():
+    infos = model_infos()
+    assert {i.role for i in infos} >= {"default", "baseline"}
+    for info in infos:
+        s = sample(info.family, 2)
+        g = guess(s, model=info.name)
+        assert (g.source, g.family, g.model) == ("mlp", info.family, info.name)
+        np.testing.assert_array_equal(g.states[:, 0], s.starts)
+        np.testing.assert_array_equal(g.states[:, -1], s.goals)
+        np.testing.assert_allclose(g.controls, lstsq_controls(s, g.states), rtol=0, atol=1e-12 * s.u_max)
+        assert g.metrics == evaluate(s, g.states, g.controls)
 
 
 def test_model_infos_list_one_default_model_per_shipped_family():

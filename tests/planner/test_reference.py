@@ -27,7 +27,7 @@ def _bang_coast_bang_fuel(scenario) -> float:
     return 2 * travel / (scenario.dt * (scenario.horizon - 1))
 
 
-def _linprog_states_and_controls(scenario) -> float:
+def _highs_fuel_over_states_and_controls(scenario) -> float:
     """Min fuel over states, controls and slacks s >= |u| with the dynamics as equality rows, by HiGHS."""
     a, b = discrete(scenario)
     t, nx, nu, dt = scenario.horizon, scenario.nx, scenario.nu, scenario.dt
@@ -94,7 +94,7 @@ def test_lp_optimum_of_a_swarm_is_the_sum_of_its_agents(head_on_swap):
 def test_lp_optimum_equals_an_independent_highs_lp_over_states_and_controls(case, request):
     s = sample(case, 3) if "-" in case else request.getfixturevalue(case)
     fuel, _ = lp_optimum(s)
-    assert fuel == pytest.approx(_linprog_states_and_controls(s), rel=1e-7)
+    assert fuel == pytest.approx(_highs_fuel_over_states_and_controls(s), rel=1e-7)
 
 
 @pytest.mark.parametrize("case", ["single_di", "single_cwh", "pro-1"])
@@ -110,7 +110,7 @@ def test_a_saturated_transfer_costs_more_than_the_unsaturated_closed_form(single
     fuel, controls = lp_optimum(tight)
     assert fuel > _bang_coast_bang_fuel(single_di) * (1 + 1e-6)
     assert np.abs(controls).max() <= 0.1 * (1 + 1e-9)
-    assert fuel == pytest.approx(_linprog_states_and_controls(tight), rel=1e-7)
+    assert fuel == pytest.approx(_highs_fuel_over_states_and_controls(tight), rel=1e-7)
 
 
 def test_an_unreachable_goal_is_an_error_naming_the_agent():

@@ -20,8 +20,7 @@ def errors_of(data, **kw):
     return {".".join(map(str, e["loc"])): e["msg"] for e in info.value.errors()}
 
 
-def with_(**changes):
-    return scenario_dict(**changes)
+with_ = scenario_dict
 
 
 def test_valid_scenario_derives_shapes():
@@ -78,7 +77,7 @@ def test_negative_obstacle_radius_names_the_obstacle():
 
 
 def test_non_positive_mean_motion_rejected():
-    errs = errors_of(with_(dynamics={"model": "cwh", "mean_motion": 0.0}), )
+    errs = errors_of(with_(dynamics={"model": "cwh", "mean_motion": 0.0}))
     assert "dynamics.cwh.mean_motion" in errs
 
 
