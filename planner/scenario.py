@@ -209,6 +209,14 @@ class Scenario(_Strict):
     def nu(self) -> int:
         return self.dim
 
+    def __eq__(self, other: object) -> bool:
+        """Equal fields; the cached arrays (`starts`, `goals`, ...) derive from them and do not take part."""
+        if not isinstance(other, Scenario):
+            return NotImplemented
+        return self.model_dump() == other.model_dump()
+
+    __hash__ = None  # fields are lists: a scenario is not hashable
+
     @property
     def n_agents(self) -> int:
         return len(self.agents)

@@ -167,11 +167,13 @@ def test_load_scenario_reads_a_file_document_and_a_dict(tmp_path, di3d):
         assert again.model_dump() == di3d.model_dump()
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError,
-                   reason="Scenario.__eq__ raises: pydantic compares __dict__, which holds the cached_property arrays "
-                          "(starts, goals) that validation fills in, and numpy's == has no truth value")
 def test_equal_scenarios_compare_equal(di3d):
     assert load_scenario(di3d.model_dump_json()) == di3d
+    _ = di3d.starts, di3d.goals  # cached arrays do not take part
+    assert di3d == load_scenario(di3d.model_dump_json())
+    moved = di3d.model_dump()
+    moved["agents"][0]["goal"][0] += 0.01
+    assert load_scenario(moved) != di3d
 
 
 def test_malformed_json_is_a_validation_error():
