@@ -15,7 +15,7 @@ Modules inside the package import from each other's modules, never from this one
 from planner.families import FAMILIES, sample
 from planner.guess import Guess, guess
 from planner.metrics import Metrics, evaluate
-from planner.refiner import IterationRecord, RefineResult, RefinerSettings, SolverStatus, refine
+from planner.refine import IterationRecord, RefineResult, RefinerSettings, SolverStatus, refine
 from planner.scenario import Limits, Scenario, load_scenario
 
 __all__ = [

@@ -1,0 +1,51 @@
+"""The SCP loop: relinearize, recentre the proximal terms and the trust region, solve, at a loose tolerance.
+
+Converged when the slacks are below slack_tol and either the largest position step is below step_tol or the
+relative fuel change is below fuel_tol; after stall_iterations the tolerance tightens; a loop that stops
+moving with a slack left (a stationary point of the penalized problem) hands over to the final phase, whose
+hard constraints decide feasibility; max_iterations otherwise. Without collision rows there is no loop.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from planner.refine.result import IterationRecord, SolverStatus
+from planner.refine.state import RunState
+
+STUCK_SHARE = 0.1  # a step below this share of step_tol counts as not moving
+FUEL_FLOOR = 1e-12  # the relative fuel change is taken against at least this fuel
+
+
+def scp_loop(state: RunState, z: np.ndarray) -> tuple[SolverStatus, str, np.ndarray]:
+    """The SCP loop from iterate z, the QP set up at it: (status, message, last iterate)."""
+    p, qp = state.problem, state.qp
+    cfg = p.settings.loop
+    fuel_prev = np.inf
+    stuck = 0  # consecutive loop iterations that did not move
+    for it in range(1, p.settings.max_iterations + 1 if qp.k_rows else 1):
+        if state.past_deadline():
+            return SolverStatus.TIME_LIMIT, f"stopped after {p.settings.time_limit_s} s", z
+        res = qp.solve()
+        if res.x is None or not np.all(np.isfinite(res.x)):
+            return SolverStatus.ERROR, f"OSQP returned no solution ({res.info.status})", z
+        step = float(np.abs(p.positions(res.x) - p.positions(z)).max())
+        z = res.x
+        fuel, slack = p.fuel(z), p.max_slack(z)
+        state.history.append(IterationRecord(it, fuel, slack, step, res.info.iter, res.info.status))
+        converged = slack <= cfg.slack_tol and (
+            step <= cfg.step_tol or abs(fuel - fuel_prev) <= cfg.fuel_tol * max(abs(fuel), FUEL_FLOOR)
+        )
+        fuel_prev = fuel
+        stuck = stuck + 1 if step <= STUCK_SHARE * cfg.step_tol else 0
+        z, grown = state.grow_if_close(z)  # pairs that came close outside the pattern force a new setup
+        if not grown:
+            if converged:
+                return SolverStatus.CONVERGED, "", z
+            if stuck >= cfg.stuck_iterations:
+                return SolverStatus.CONVERGED, f"SCP loop stalled at slack {slack:.2g}; the final phase took over", z
+            qp.relinearize(z, state.margin)
+        if it == cfg.stall_iterations:
+            # ADMM jitter at the loose tolerance keeps this loop from settling: tighten it.
+            qp.update_settings(eps_abs=cfg.eps_stalled, eps_rel=cfg.eps_stalled)
+    return (SolverStatus.MAX_ITERATIONS if qp.k_rows else SolverStatus.CONVERGED), "", z

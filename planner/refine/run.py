@@ -1,0 +1,122 @@
+"""`refine`: the phases in order (`start`, `loop`, `final`), and `solve_subproblem`, one convex subproblem."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from planner.refine.final import best_candidate, final_phase
+from planner.refine.loop import scp_loop
+from planner.refine.pattern import initial_pattern
+from planner.refine.problem import Problem
+from planner.refine.result import Candidate, RefineResult, SolverStatus
+from planner.refine.settings import RefinerSettings
+from planner.refine.start import check_start, first_iterate, initial_plan
+from planner.refine.state import RunState
+from planner.scenario import Scenario
+
+# `solve_subproblem` tightens OSQP's tolerance beyond eps_exact until polishing succeeds, within these steps ...
+SUBPROBLEM_TIGHTENING = (1e-7, 1e-9)
+SUBPROBLEM_MAX_ITER = 20000  # ... and this many ADMM iterations per solve: a reference solve, not a fast one
+
+
+def refine(
+    scenario: Scenario,
+    states: np.ndarray | None = None,
+    controls: np.ndarray | None = None,
+    settings: RefinerSettings | None = None,
+) -> RefineResult:
+    """Refine a plan for `scenario` from the initial iterate (states (N, T+1, nx), controls (N, T, nu)); the
+    controls from the states when only states are given; the cold start when None."""
+    return _run(Problem.of(scenario, settings), states, controls)
+
+
+def _run(problem: Problem, states: np.ndarray | None, controls: np.ndarray | None) -> RefineResult:
+    t_start = time.perf_counter()
+    cfg = problem.settings
+    warm = states is not None
+    states, controls = initial_plan(problem, states, controls)
+    z = problem.to_z(np.asarray(states, float), np.asarray(controls, float))
+    state = RunState.begin(problem, t_start)
+    clear = None  # a warm start's exact plan, clear of every keep-out zone
+    if warm:
+        check = check_start(state, z)
+        if check.certified is not None:
+            return _result(state, SolverStatus.CONVERGED, check.message, [check.certified], t_start, 0.0, 0.0, warm)
+        clear = check.clear
+    final_only = clear is not None and cfg.start.clear_start_final
+    if final_only:
+        z = problem.to_z(clear.states, clear.controls)
+    elif not problem.convex:
+        z = first_iterate(state, z, np.asarray(states, float) if warm else None, refine)
+    z = state.qp.start(z, initial_pattern(problem, z), state.margin)
+    t_setup = time.perf_counter() - t_start
+    if final_only:
+        status, message = SolverStatus.CONVERGED, "the start was clear: final phase only"
+    else:
+        status, message, z = scp_loop(state, z)
+    candidates = final_phase(state, z, warm) if status != SolverStatus.ERROR else [state.candidate(z)]
+    if state.late and status == SolverStatus.CONVERGED:
+        status, message = SolverStatus.TIME_LIMIT, f"final phase stopped after {cfg.time_limit_s} s"
+    t_solve = time.perf_counter() - t_start - t_setup
+    return _result(state, status, message, candidates, t_start, t_setup, t_solve, warm)
+
+
+def _result(state: RunState, status: SolverStatus, message: str, candidates: list[Candidate], t_start: float,
+            t_setup: float, t_solve: float, warm: bool) -> RefineResult:
+    """The result of the best candidate (`best_candidate`); infeasible when even that one is."""
+    best = best_candidate(candidates)
+    metrics = best.metrics
+    if status != SolverStatus.ERROR and not metrics.feasible:
+        status = SolverStatus.INFEASIBLE
+        message = "; ".join(
+            filter(None, [message, f"no feasible plan found: largest relative violation "
+                                   f"{metrics.relative_violations.max():.3g}"])
+        )
+    total = time.perf_counter() - t_start
+    return RefineResult(
+        status=status,
+        states=best.states,
+        controls=best.controls,
+        metrics=metrics,
+        iterations=len(state.history),
+        osqp_iterations=state.osqp_iterations,
+        history=state.history,
+        timings={"setup_s": t_setup, "solve_s": t_solve, "finish_s": total - t_setup - t_solve, "total_s": total},
+        warm_started=warm,
+        message=message,
+        setups=state.setups,
+    )
+
+
+@dataclass
+class Subproblem:
+    """A convex subproblem's solution: fuel, states (N, T+1, nx), controls (N, T, nu), and its collision rows:
+    pairs (K, 3) of (i, j, t), obstacle_pairs (K', 3) of (i, m, t)."""
+
+    fuel: float
+    states: np.ndarray
+    controls: np.ndarray
+    pairs: np.ndarray
+    obstacle_pairs: np.ndarray
+
+
+def solve_subproblem(scenario: Scenario, states: np.ndarray, controls: np.ndarray,
+                     settings: RefinerSettings | None = None) -> Subproblem:
+    """The convex subproblem linearized at (states, controls), with hard constraints and the final phase's
+    proximal weights, solved once by OSQP (polished). For cross-checks against a reference formulation."""
+    problem = Problem.of(scenario, settings)
+    state = RunState.begin(problem, time.perf_counter())
+    qp = state.qp
+    z = problem.to_z(np.asarray(states, float), np.asarray(controls, float))
+    z = qp.start(z, initial_pattern(problem, z), state.margin)
+    qp.relinearize(z, state.margin, final=True, rho=qp.final_rho())
+    for eps in (problem.settings.final.eps_exact, *SUBPROBLEM_TIGHTENING):  # tighten until polishing succeeds
+        qp.update_settings(eps_abs=eps, eps_rel=eps, polishing=True, max_iter=SUBPROBLEM_MAX_ITER)
+        res = qp.solve()
+        if res.info.status_polish == 1:
+            break
+    x, u = problem.from_z(res.x)
+    return Subproblem(problem.fuel(res.x), x, u, qp.pattern.pairs, qp.pattern.obs)

@@ -1,0 +1,135 @@
+"""How a run begins: the cold start, the certificate of a given start, and a better first linearization point.
+
+A warm start (a network's guess) is used as given, and first its vertex is tried: certified optimal for every
+agent's collision-free LP and clear of everything, it is the global optimum; certified with obstacle
+half-spaces held tight, a KKT point of the problem. Either way no QP runs. A start whose vertex or finished
+plan is merely clear goes straight to the final phase: linearized at a clear plan, the hard half-spaces admit
+it, so every final solve is feasible without a trust region. Otherwise the first linearization point is
+improved: for long horizons by the plan on a coarser grid, else, for a cold start, by the collision-free
+optimum.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from planner.guess import controls_from_states, interpolation, min_energy
+from planner.refine.finish import rollout
+from planner.refine.pattern import Pattern
+from planner.refine.problem import Problem
+from planner.refine.result import Candidate, IterationRecord, RefineResult
+from planner.refine.settings import RefinerSettings
+from planner.refine.state import RunState
+from planner.scenario import Scenario
+
+COARSE_SHARE = 0.5  # of the time limit, for the coarse stage of a cold start: the fine solve needs the rest
+PORTFOLIO_SHARE = 0.25  # ... for each of a warm start's two coarse solves, together that half
+
+# refine(scenario, states, controls, settings): the coarse stage refines the coarse scenario with the whole method.
+Refine = Callable[[Scenario, np.ndarray | None, np.ndarray | None, RefinerSettings], RefineResult]
+
+
+def initial_plan(problem: Problem, states: np.ndarray | None, controls: np.ndarray | None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The plan a run starts from: the given one (its controls from its states when None), else the cold start.
+    The cold start of a convex problem (one agent, no obstacles) is the minimum-energy transfer, which obeys
+    the dynamics and both boundary states, so the first QP starts near its solution; with collision rows the
+    straight line, whose local optima cost less fuel."""
+    s = problem.scenario
+    if states is None:
+        return (min_energy if problem.convex else interpolation)(s)
+    if controls is None:
+        return states, controls_from_states(s, states)
+    return states, controls
+
+
+@dataclass
+class StartCheck:
+    """What a given start is: certified (the plan to return, with its message), or clear (a plan the final
+    phase can start from), or neither."""
+
+    certified: Candidate | None = None
+    message: str = ""
+    clear: Candidate | None = None
+
+
+def check_start(state: RunState, z: np.ndarray) -> StartCheck:
+    """The certificate of a warm start z: its vertex, certified and clear, is returned with no QP; a clear
+    vertex or finished plan may go straight to the final phase (`clear_start_final`)."""
+    clear = None
+    vertex, certified, held = state.vertex(z)
+    if vertex is not None and (plan := Candidate.of(state.problem.scenario, *vertex)).feasible:
+        if certified:
+            # Each agent's LP is solved exactly, the plan is clear of everything, and the multipliers certify
+            # it: with no obstacle half-space held tight, no constraint left out binds, so this is the global
+            # optimum; with some, a KKT point (what SCP converges to).
+            message = ("the initial iterate's vertex is a certified KKT point (a local optimum)"
+                       if held else "the initial iterate's vertex is the certified optimum")
+            return StartCheck(certified=plan, message=message)
+        clear = plan
+    if clear is None and state.problem.settings.start.clear_start_final and (plan := state.candidate(z)).feasible:
+        clear = plan
+    return StartCheck(clear=clear)
+
+
+def coarse_start(state: RunState, states: np.ndarray | None, share: float, refine: Refine) -> RefineResult | None:
+    """The scenario refined on a grid coarse_factor times coarser (same start, goal and u_max), from the samples
+    of `states` there (cold when None), when the horizon divides into at least coarse_min_steps such steps;
+    None otherwise or when that plan failed. share: the part of time_limit_s it may use. Its controls, held
+    over each coarse step, are an exact plan on the fine grid and a near-optimal start."""
+    settings = state.problem.settings
+    f, s = settings.start.coarse_factor, state.problem.scenario
+    if f <= 1 or s.horizon % f or s.horizon // f < settings.start.coarse_min_steps:
+        return None
+    # A copy keeps the cached starts, goals and obstacle centres, which do not depend on horizon or dt.
+    coarse = s.model_copy(update={"horizon": s.horizon // f, "dt": s.dt * f})
+    limit = settings.time_limit_s  # the fine clock started before the coarse solve
+    coarse_settings = replace(settings, time_limit_s=None if limit is None else limit * share)
+    # itself coarse-started where its horizon allows
+    result = refine(coarse, None if states is None else states[:, ::f], None, coarse_settings)
+    state.coarse_setups += result.setups
+    return result if result.metrics.feasible else None
+
+
+def first_iterate(state: RunState, z: np.ndarray, states: np.ndarray | None, refine: Refine) -> np.ndarray:
+    """A better first linearization point than z (core variables): for long horizons the plan on a coarser
+    grid, refined from the samples of `states` (a warm start) when given; else, for a cold start, the
+    collision-free optimum; else z.
+
+    The coarse portfolio: a guess can lead to a worse local optimum than the straight line, and the coarse
+    plans' fuels rank the fine optima they lead to, so a warm start also solves the cold coarse problem and
+    keeps the plan with less fuel."""
+    cfg = state.problem.settings.start
+    portfolio = states is not None and cfg.coarse_portfolio
+    coarse = coarse_start(state, states, PORTFOLIO_SHARE if portfolio else COARSE_SHARE, refine)
+    origin = "the start" if states is not None else "the straight line"
+    paid = 0 if coarse is None else coarse.osqp_iterations  # ADMM iterations of every coarse solve
+    if coarse is not None and portfolio:
+        cold = coarse_start(state, None, PORTFOLIO_SHARE, refine)
+        if cold is not None:
+            paid += cold.osqp_iterations
+            if cold.metrics.fuel < coarse.metrics.fuel:
+                coarse, origin = cold, "the straight line (it beat the start's)"
+    if coarse is not None:
+        u = np.repeat(coarse.controls, cfg.coarse_factor, axis=1).reshape(state.problem.lay.n, -1)
+        state.coarse_iterations += paid
+        state.history.append(IterationRecord(0, coarse.metrics.fuel, float("nan"), float("nan"), paid,
+                                             f"coarse start from {origin}: T={coarse.controls.shape[1]}, "
+                                             f"{coarse.iterations} iterations, {coarse.status.value}"))
+        return state.problem.to_z(*rollout(state.problem.scenario, u, state.problem.maps))
+    if states is not None:
+        return z  # a warm start is a better point than the collision-free optimum
+    return collision_free_optimum(state, z)
+
+
+def collision_free_optimum(state: RunState, z: np.ndarray) -> np.ndarray:
+    """The collision-free optimum from z (one loose QP without collision rows), or z when that solve failed:
+    lines that cross each other linearize badly."""
+    state.qp.setup(z, Pattern.empty(), state.margin)
+    res = state.qp.solve()
+    if res.x is not None and np.all(np.isfinite(res.x)):
+        return res.x[: state.problem.lay.n_core]
+    return z
