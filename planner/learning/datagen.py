@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from planner.families import FAMILIES, sample
+from planner.learning.extras import require_train_extra
 
 log = logging.getLogger(__name__)
 
@@ -56,10 +57,19 @@ def git_commit() -> str:
         return "unknown"
 
 
+def refiner_sources() -> list[Path]:
+    """The refiner's source files: planner/refiner.py and the planner/refine package, whichever exist."""
+    package = Path(__file__).resolve().parents[1]
+    single = package / "refiner.py"
+    return ([single] if single.exists() else []) + sorted((package / "refine").glob("**/*.py"))
+
+
 def refiner_hash() -> str:
     """Short hash of the refiner's source, so data can be traced to the solver version that made it."""
-    src = (REPO / "planner" / "refiner.py").read_bytes()
-    return hashlib.sha256(src).hexdigest()[:12]
+    digest = hashlib.sha256()
+    for path in refiner_sources():
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:12]
 
 
 def _pin_threads() -> None:
@@ -310,7 +320,7 @@ def summarize(data_dir: str | Path) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m planner.learning.datagen FAMILY --n N --seed S --out DIR [--workers W] [--shard-size K]`."""
+    """`planner datagen FAMILY --n N --seed S --out DIR [--workers W] [--shard-size K]`."""
     import argparse
 
     ap = argparse.ArgumentParser(prog="planner datagen", description=__doc__.splitlines()[0])
@@ -321,6 +331,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--shard-size", type=int, default=None)
     args = ap.parse_args(argv)
+    require_train_extra("datagen")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     res = run(args.family, args.n, args.seed, args.out, args.workers, args.shard_size)
     print(json.dumps(res.to_dict(), indent=2))

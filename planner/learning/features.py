@@ -88,12 +88,6 @@ def boundary_from_features(x: np.ndarray, n_agents: int, dim: int) -> tuple[np.n
     return per[..., :nx], per[..., 3 * dim : 3 * dim + nx]
 
 
-def _dynamics(sig: dict) -> DoubleIntegrator | CWH:
-    if sig["dynamics"] == "cwh":
-        return CWH(mean_motion=sig["mean_motion"])
-    return DoubleIntegrator(dim=sig["dim"])
-
-
 @lru_cache(maxsize=32)
 def _discrete_cached(model: str, dim: int, mean_motion: float | None, dt: float) -> tuple[np.ndarray, np.ndarray]:
     dyn = CWH(mean_motion=mean_motion) if model == "cwh" else DoubleIntegrator(dim=dim)

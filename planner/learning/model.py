@@ -1,6 +1,6 @@
 """The paper's MLP, its artifact (safetensors weights + JSON model card) and a fast numpy forward pass.
 
-Artifact layout, `models/<name>/`:
+Artifact layout, `planner/models/<name>/` (package data):
     model.safetensors  weights `layers.{k}.weight` (out, in) / `layers.{k}.bias` (out,) for the Linear
                        layers in order, and the standardization `norm.x_mean`, `norm.x_std`, `norm.y_mean`,
                        `norm.y_std`; loads without executing code.

@@ -1,13 +1,10 @@
-"""Training: the paper's MLP (and improvements) on refiner data; the Fig. 2 architecture sweep.
+"""Training: the paper's MLP (and our dynamics-layer variant) on refiner data; the Fig. 2 architecture sweep.
 
 Defaults are the paper's: 4 hidden layers of 100 units, ReLU, dropout 0.5, MSE on positions and
-velocities, Adam with lr 1e-3, a 70/15/15 split and early stopping on the validation loss. Inputs and
-outputs are standardized (mean/std over the training split, stored with the model). Deterministic for
-a given seed (single process, torch deterministic algorithms, seeded shuffling).
-
-The split is by scenario seed (a fixed hash of the seed), so every model of a family, whatever its
-dataset size, holds out the same scenarios: the committed test split (tests/data/<family>.npz) is never
-trained on.
+velocities, Adam with lr 1e-3, a 70/15/15 split by scenario seed (`splits`) and early stopping on the
+validation loss. Inputs and outputs are standardized (mean/std over the training split, stored with the
+model). Deterministic for a given seed (single process, torch deterministic algorithms, seeded shuffling).
+Needs the `train` extra (torch).
 """
 
 from __future__ import annotations
@@ -21,109 +18,25 @@ import numpy as np
 
 from planner.families import sample
 from planner.learning import datagen
-from planner.learning.features import (
-    baseline_maps,
-    baseline_states,
-    control_maps,
-    feature_layout,
-    n_agent_features,
-    signature,
-)
-from planner.learning.model import build_torch, linear_layers, save
+from planner.learning.card import annotate, model_card, write_card
+from planner.learning.dataset import Part, controls_head, training_parts
+from planner.learning.evaluation import evaluate_split
+from planner.learning.extras import require_train_extra
+from planner.learning.features import signature
+from planner.learning.model import build_torch, linear_layers, load, save
+from planner.learning.splits import TEST, TRAIN, VAL, split_of
 
 log = logging.getLogger(__name__)
 
-PAPER_HIDDEN = (100, 100, 100, 100)
-SPLIT = (0.70, 0.15, 0.15)
-TEST_SPLIT_DIR = Path(__file__).resolve().parents[2] / "tests" / "data"
-
-
-def split_of(seeds: np.ndarray, fractions: tuple[float, float, float] = SPLIT) -> np.ndarray:
-    """0 train, 1 validation, 2 test, from a fixed integer hash of each scenario seed."""
-    h = (np.asarray(seeds, dtype=np.uint64) * np.uint64(2654435761) + np.uint64(97)) % np.uint64(2**32)
-    u = h.astype(np.float64) / 2**32
-    return np.where(u < fractions[0], 0, np.where(u < fractions[0] + fractions[1], 1, 2))
-
-
-def _targets(arrays: dict, sig: dict, residual: str | None) -> np.ndarray:
-    """(K, N, T-1, nx) interior states, minus the baseline when residual."""
-    states = arrays["states"]
-    interior = states[:, :, 1:-1]
-    if not residual:
-        return interior
-    phi0, phit = baseline_maps(sig, residual)
-    base = baseline_states(states[:, :, 0], states[:, :, -1], phi0[1:-1], phit[1:-1])
-    return interior - base
-
-
-def _prepare(arrays: dict, sig: dict, residual: str | None, output: str) -> tuple[np.ndarray, dict]:
-    """Network targets y (K, ...) and, for output "controls", the per-agent aux arrays of the loss."""
-    k = len(arrays["seed"])
-    if output == "states":
-        return _targets(arrays, sig, residual).reshape(k, -1), {}
-    if output != "controls":
-        raise ValueError(f"output: unknown {output!r}; choose states or controls")
-    k_me, _, phi0, psi = control_maps(sig)
-    states = arrays["states"]
-    n = states.shape[1]
-    x0, xt = states[:, :, 0], states[:, :, -1]
-    u_me = np.concatenate([x0, xt], axis=-1) @ k_me.T  # (K, N, T nu)
-    s_me = np.einsum("tij,knj->knti", phi0[1:-1], x0) + np.einsum("tij,knj->knti", psi[1:-1], u_me)
-    u_gt = arrays["controls"].reshape(k, n, -1)
-    aux = {"s_me": s_me.reshape(k, n, -1), "s_gt": states[:, :, 1:-1].reshape(k, n, -1), "u_me": u_me, "u_gt": u_gt}
-    return (u_gt - u_me).reshape(k, -1), aux
-
-
-def _loss_scale(rows: np.ndarray, width: int, dim: int) -> np.ndarray:
-    """Per-entry std of per-agent rows (..., steps*width), floored per quantity (positions / velocities or
-    control axes together) at 1e-3 of that quantity's largest std, so constant entries (e.g. z) stay finite."""
-    std = rows.reshape(-1, rows.shape[-1]).std(axis=0).reshape(-1, width)
-    groups = [slice(0, dim), slice(dim, 2 * dim)] if width == 2 * dim else [slice(0, width)]
-    for g in groups:
-        std[:, g] = np.maximum(std[:, g], 1e-3 * max(float(std[:, g].max()), 1e-300))
-    return std.reshape(-1)
-
-
-def _aux_rows(aux: dict) -> dict:
-    return {k: v.reshape(-1, 1, v.shape[-1]) for k, v in aux.items()}
-
-
-def _per_agent(x: np.ndarray, y: np.ndarray, n: int, dim: int) -> tuple[np.ndarray, np.ndarray]:
-    f = n_agent_features(dim)
-    return x[:, : n * f].reshape(-1, f), y.reshape(x.shape[0] * n, y.shape[-1] // n)
-
-
-def state_errors(pred: np.ndarray, true: np.ndarray, dim: int) -> dict[str, np.ndarray]:
-    """Per-instance RMSE over every agent, step t = 0..T and component: positions, velocities, both."""
-    d = pred - true
-    k = d.shape[0]
-    return {
-        "pos": np.sqrt((d[..., :dim] ** 2).reshape(k, -1).mean(axis=1)),
-        "vel": np.sqrt((d[..., dim:] ** 2).reshape(k, -1).mean(axis=1)),
-        "state": np.sqrt((d**2).reshape(k, -1).mean(axis=1)),
-    }
-
-
-def evaluate_split(model, arrays: dict) -> dict:
-    """RMSE (mean, std) and fuel of a LoadedModel's plans against the ground truth of `arrays`."""
-    from planner.learning.model import LoadedModel
-
-    assert isinstance(model, LoadedModel)
-    dim = model.signature["dim"]
-    pred, controls = model.predict(arrays["features"])
-    err = state_errors(pred, arrays["states"], dim)
-    dt = model.signature["dt"]
-    fuel = np.abs(controls).sum(axis=(1, 2, 3)) * dt
-    out = {"n": int(len(pred))}
-    for key, val in err.items():
-        out[f"rmse_{key}_mean"] = float(val.mean())
-        out[f"rmse_{key}_std"] = float(val.std())
-    out["fuel_net_mean"] = float(fuel.mean())
-    out["fuel_net_std"] = float(fuel.std())
-    out["fuel_true_mean"] = float(arrays["fuel"].mean())
-    out["fuel_true_std"] = float(arrays["fuel"].std())
-    out["fuel_ratio"] = out["fuel_net_mean"] / max(out["fuel_true_mean"], 1e-300)
-    return out
+PAPER_HIDDEN = (100, 100, 100, 100)  # the paper's architecture (Fig. 2's best)
+# Standardization: an input whose std is below this (relative to its mean) is constant and gets std 1, so it
+# stays 0; an output's std is floored at this fraction of the largest, so the network cannot move a constant.
+CONSTANT_INPUT_RTOL = 1e-12
+OUTPUT_STD_FLOOR = 1e-4
+_TINY = 1e-300  # guards a floor against an all-zero quantity
+LOG_EVERY_EPOCHS = 10
+MIN_TRAIN_INSTANCES = 10  # fewer accepted instances cannot fill three splits
+SWEEP_MAX_MINUTES = 10  # per grid point
 
 
 def _set_threads(threads: int) -> None:
@@ -134,6 +47,89 @@ def _set_threads(threads: int) -> None:
         torch.set_num_interop_threads(1)
     except RuntimeError:
         pass
+
+
+def standardization(x_tr: np.ndarray, y_tr: np.ndarray) -> dict[str, np.ndarray]:
+    """Mean and std of the training inputs (R, F) and targets (R, Y); constant inputs (e.g. the zero
+    accelerations) get std 1, constant outputs (e.g. the z axis of in-plane transfers) a tiny std."""
+    x_mean, x_std = x_tr.mean(axis=0), x_tr.std(axis=0)
+    y_mean, y_std = y_tr.mean(axis=0), y_tr.std(axis=0)
+    x_std = np.where(x_std > CONSTANT_INPUT_RTOL * (1 + np.abs(x_mean)), x_std, 1.0)
+    y_std = np.maximum(y_std, OUTPUT_STD_FLOOR * max(float(y_std.max()), _TINY))
+    return {"x_mean": x_mean, "x_std": x_std, "y_mean": y_mean, "y_std": y_std}
+
+
+def _tensor(a):
+    import torch
+
+    return torch.as_tensor(np.asarray(a, dtype=np.float32))
+
+
+def _loss_function(head: dict | None, norm: dict):
+    """loss(out, idx, aux, target) on standardized outputs: their MSE, or with `head` (output "controls")
+    the MSE of the standardized interior states and controls that the control changes lead to."""
+    import torch
+
+    if head is None:
+        return lambda out, idx, aux, target: torch.mean((out - target) ** 2)
+    hm, hp, hs, hu = (_tensor(head[k]) for k in ("m", "p", "s_std", "u_std"))
+    ym, ys = _tensor(norm["y_mean"]), _tensor(norm["y_std"])
+    tnu = hp.shape[0]
+
+    def loss_fn(out, idx, aux, target):
+        delta = (out * ys + ym).reshape(-1, tnu)
+        s_me, s_gt, u_me, u_gt = (aux[k][idx].reshape(-1, aux[k].shape[-1]) for k in ("s_me", "s_gt", "u_me", "u_gt"))
+        states = s_me + delta @ hm.T
+        u = u_me + delta @ hp.T
+        loss = torch.mean(((states - s_gt) / hs) ** 2) + torch.mean(((u - u_gt) / hu) ** 2)
+        if head.get("fuel_weight"):
+            loss = loss + head["fuel_weight"] * torch.mean(torch.abs(u)) / head["fuel_scale"]
+        return loss
+
+    return loss_fn
+
+
+def _epochs(net, data: dict, loss_fn, options: dict) -> tuple[dict, dict]:
+    """Adam with seeded shuffling and early stopping; returns (best state dict, history)."""
+    import torch
+
+    xt, yt, at, xv, yv, av = (data[k] for k in ("xt", "yt", "at", "xv", "yv", "av"))
+    batch_size, max_minutes = options["batch_size"], options["max_minutes"]
+    opt = torch.optim.Adam(net.parameters(), lr=options["lr"], weight_decay=options["weight_decay"])
+    gen = torch.Generator().manual_seed(options["seed"])
+    best = (np.inf, None, 0)
+    hist = {"train": [], "val": []}
+    t0 = time.perf_counter()
+    stopped = "max_epochs"
+    for epoch in range(options["max_epochs"]):
+        net.train()
+        perm = torch.randperm(len(xt), generator=gen)
+        total = 0.0
+        for i in range(0, len(xt), batch_size):
+            idx = perm[i : i + batch_size]
+            opt.zero_grad(set_to_none=True)
+            loss = loss_fn(net(xt[idx]), idx, at, yt[idx])
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(idx)
+        net.eval()
+        with torch.inference_mode():
+            val = float(loss_fn(net(xv), slice(None), av, yv))
+        hist["train"].append(total / len(xt))
+        hist["val"].append(val)
+        if val < best[0]:
+            best = (val, {k: v.clone() for k, v in net.state_dict().items()}, epoch)
+        if options["progress"] and epoch % LOG_EVERY_EPOCHS == 0:
+            log.info("epoch %d train %.4g val %.4g best %.4g@%d", epoch, hist["train"][-1], val, best[0], best[2])
+        if epoch - best[2] >= options["patience"]:
+            stopped = "early_stopping"
+            break
+        if max_minutes is not None and time.perf_counter() - t0 > 60 * max_minutes:
+            stopped = "time_limit"
+            break
+    hist.update(best_epoch=best[2], best_val=best[0], epochs=len(hist["val"]), stopped=stopped,
+                train_s=time.perf_counter() - t0)
+    return best[1], hist
 
 
 def fit(
@@ -157,85 +153,29 @@ def fit(
 ) -> tuple[object, dict, dict]:
     """Train one network on standardized data; returns (net, norm, history) with the best-validation weights.
 
-    Without `head` the loss is the MSE of the standardized outputs. With `head` (output "controls") the
-    outputs are control changes delta, and the loss is the MSE of the resulting standardized interior
-    states plus the MSE of the resulting standardized controls (see `_controls_head`).
+    x_tr (R, F), y_tr (R, Y) and the validation pair. Without `head` the loss is the MSE of the standardized
+    outputs. With `head` (output "controls", `dataset.controls_head`) the outputs are control changes delta,
+    and the loss is the MSE of the resulting standardized interior states plus that of the controls.
     """
     import torch
 
     torch.manual_seed(seed)
     np.random.seed(seed)
     torch.use_deterministic_algorithms(True)
-    x_mean, x_std = x_tr.mean(axis=0), x_tr.std(axis=0)
-    y_mean, y_std = y_tr.mean(axis=0), y_tr.std(axis=0)
-    # Constant inputs (e.g. the zero accelerations, di2d-1's fixed ends) get std 1, so they stay 0. Constant
-    # outputs (e.g. the z axis of in-plane PRO transfers) get a tiny std, so the network cannot move them.
-    x_std = np.where(x_std > 1e-12 * (1 + np.abs(x_mean)), x_std, 1.0)
-    y_std = np.maximum(y_std, 1e-4 * max(float(y_std.max()), 1e-300))
-    norm = {"x_mean": x_mean, "x_std": x_std, "y_mean": y_mean, "y_std": y_std}
-
-    def t(a):
-        return torch.as_tensor(np.asarray(a, dtype=np.float32))
-
-    xt, yt = t((x_tr - x_mean) / x_std), t((y_tr - y_mean) / y_std)
-    xv, yv = t((x_va - x_mean) / x_std), t((y_va - y_mean) / y_std)
+    norm = standardization(x_tr, y_tr)
+    x_mean, x_std, y_mean, y_std = (norm[k] for k in ("x_mean", "x_std", "y_mean", "y_std"))
+    data = {"xt": _tensor((x_tr - x_mean) / x_std), "yt": _tensor((y_tr - y_mean) / y_std),
+            "xv": _tensor((x_va - x_mean) / x_std), "yv": _tensor((y_va - y_mean) / y_std), "at": None, "av": None}
+    loss_fn = _loss_function(head, norm)
     if head is not None:
-        hm, hp = t(head["m"]), t(head["p"])
-        hs, hu = t(head["s_std"]), t(head["u_std"])
-        ym, ys = t(y_mean), t(y_std)
-        tnu = hp.shape[0]
-        at = {k: t(v) for k, v in aux_tr.items()}
-        av = {k: t(v) for k, v in aux_va.items()}
-
-    def loss_fn(out, idx, aux, target):
-        if head is None:
-            return torch.mean((out - target) ** 2)
-        delta = (out * ys + ym).reshape(-1, tnu)
-        s_me, s_gt, u_me, u_gt = (aux[k][idx].reshape(-1, aux[k].shape[-1]) for k in ("s_me", "s_gt", "u_me", "u_gt"))
-        states = s_me + delta @ hm.T
-        u = u_me + delta @ hp.T
-        loss = torch.mean(((states - s_gt) / hs) ** 2) + torch.mean(((u - u_gt) / hu) ** 2)
-        if head.get("fuel_weight"):
-            loss = loss + head["fuel_weight"] * torch.mean(torch.abs(u)) / head["fuel_scale"]
-        return loss
-
+        data["at"] = {k: _tensor(v) for k, v in aux_tr.items()}
+        data["av"] = {k: _tensor(v) for k, v in aux_va.items()}
     net = build_torch(x_tr.shape[1], y_tr.shape[1], list(hidden), dropout)
-    opt = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=weight_decay)
-    gen = torch.Generator().manual_seed(seed)
-    best = (np.inf, None, 0)
-    hist = {"train": [], "val": []}
-    t0 = time.perf_counter()
-    stopped = "max_epochs"
-    for epoch in range(max_epochs):
-        net.train()
-        perm = torch.randperm(len(xt), generator=gen)
-        total = 0.0
-        for i in range(0, len(xt), batch_size):
-            idx = perm[i : i + batch_size]
-            opt.zero_grad(set_to_none=True)
-            loss = loss_fn(net(xt[idx]), idx, at if head is not None else None, yt[idx])
-            loss.backward()
-            opt.step()
-            total += float(loss.detach()) * len(idx)
-        net.eval()
-        with torch.inference_mode():
-            val = float(loss_fn(net(xv), slice(None), av if head is not None else None, yv))
-        hist["train"].append(total / len(xt))
-        hist["val"].append(val)
-        if val < best[0]:
-            best = (val, {k: v.clone() for k, v in net.state_dict().items()}, epoch)
-        if progress and epoch % 10 == 0:
-            log.info("epoch %d train %.4g val %.4g best %.4g@%d", epoch, hist["train"][-1], val, best[0], best[2])
-        if epoch - best[2] >= patience:
-            stopped = "early_stopping"
-            break
-        if max_minutes is not None and time.perf_counter() - t0 > 60 * max_minutes:
-            stopped = "time_limit"
-            break
-    net.load_state_dict(best[1])
+    options = {"lr": lr, "weight_decay": weight_decay, "seed": seed, "batch_size": batch_size,
+               "max_epochs": max_epochs, "patience": patience, "max_minutes": max_minutes, "progress": progress}
+    best, hist = _epochs(net, data, loss_fn, options)
+    net.load_state_dict(best)
     net.eval()
-    hist.update(best_epoch=best[2], best_val=best[0], epochs=len(hist["val"]), stopped=stopped,
-                train_s=time.perf_counter() - t0)
     return net, norm, hist
 
 
@@ -248,6 +188,35 @@ def _load_sources(family: str, data_dir, extra_data, policy: str, limit: int | N
         extra.append((fam, a))
         reports.append({"family": fam, "dir": str(d), **r})
     return arrays, extra, reports
+
+
+def _check_inputs(arrays: dict, data_dir, sig: dict, options: dict) -> None:
+    own_test = options["own_data"] == "test"
+    if len(arrays["seed"]) < (1 if own_test else MIN_TRAIN_INSTANCES):
+        raise ValueError(f"data: only {len(arrays['seed'])} accepted instances in {data_dir}")
+    if own_test and not options["extra_data"]:
+        raise ValueError("own_data: 'test' needs extra_data to train on")
+    if options["structure"] == "per_agent" and sig["n_obstacles"]:
+        raise ValueError("structure: per_agent needs an obstacle-free family")
+
+
+def _fit_parts(parts: dict[int, Part], head: dict | None, options: dict):
+    tr, va = parts[TRAIN], parts[VAL]
+    return fit(tr.x, tr.y, va.x, va.y, hidden=tuple(options["hidden"]), dropout=options["dropout"],
+               seed=options["seed"], lr=options["lr"], batch_size=options["batch_size"],
+               max_epochs=options["max_epochs"], patience=options["patience"], weight_decay=options["weight_decay"],
+               max_minutes=options["max_minutes"], progress=True, aux_tr=tr.aux if head else None,
+               aux_va=va.aux if head else None, head=head)
+
+
+def _score(model_path: Path, arrays: dict, split: np.ndarray) -> dict:
+    model = load(model_path)
+    metrics = {}
+    for key, s in (("train", TRAIN), ("val", VAL), ("test", TEST)):
+        sub = {k: v[split == s] for k, v in arrays.items()}
+        if len(sub["seed"]):
+            metrics[key] = evaluate_split(model, sub)
+    return metrics
 
 
 def train(
@@ -287,181 +256,37 @@ def train(
     fuel_weight: output "controls" only; adds fuel_weight * mean|u| / mean|u_gt| to the loss (the optimum's
     own objective), which counters the fuel inflation of imitating bang-bang controls.
     own_data: "split" (70/15/15 by seed hash) or "test" (the family's own instances only test the model,
-    which then trains on extra_data alone; for pro-10, whose cold solves cost minutes each).
+    which then trains on extra_data alone; for a family whose cold solves cost minutes each).
     """
-    from planner.learning.model import load
-
+    options = {k: v for k, v in locals().items() if k not in ("family", "data_dir", "out_dir")}
     _set_threads(threads)
     t_start = time.perf_counter()
     arrays, extra, reports = _load_sources(family, data_dir, extra_data, policy, limit)
-    if len(arrays["seed"]) < (1 if own_data == "test" else 10):
-        raise ValueError(f"data: only {len(arrays['seed'])} accepted instances in {data_dir}")
-    if own_data == "test" and not extra_data:
-        raise ValueError("own_data: 'test' needs extra_data to train on")
-    sc = sample(family, int(arrays["seed"][0]))
-    sig = signature(sc)
-    n, dim, t = sig["n_agents"], sig["dim"], sig["horizon"]
-    if structure == "per_agent" and sig["n_obstacles"]:
-        raise ValueError("structure: per_agent needs an obstacle-free family")
+    sig = signature(sample(family, int(arrays["seed"][0]))) if len(arrays["seed"]) else {"n_obstacles": 0}
+    _check_inputs(arrays, data_dir, sig, options)
     if output == "controls":
-        residual = "min_energy"
-    split = split_of(arrays["seed"]) if own_data == "split" else np.full(len(arrays["seed"]), 2)
-    x = arrays["features"]
-    y, aux = _prepare(arrays, sig, residual, output)
-    parts = {s: (x[split == s], y[split == s], {k: v[split == s] for k, v in aux.items()}) for s in (0, 1, 2)}
-    if structure == "per_agent":
-        parts = {s: (*_per_agent(*parts[s][:2], n, dim), _aux_rows(parts[s][2])) for s in parts}
-        for fam, a in extra:
-            esig = signature(sample(fam, int(a["seed"][0])))
-            if esig["dim"] != dim or esig["horizon"] != t or esig["dynamics"] != sig["dynamics"]:
-                raise ValueError(f"extra_data: {fam} does not share {family}'s dynamics/horizon")
-            es = split_of(a["seed"])
-            ey, eaux = _prepare(a, esig, residual, output)
-            for s in (0, 1):  # extra data only ever trains/validates; the test split is the family's own
-                ex_, ey_ = _per_agent(a["features"][es == s], ey[es == s], esig["n_agents"], dim)
-                ea = _aux_rows({k: v[es == s] for k, v in eaux.items()})
-                merged = {k: np.concatenate([parts[s][2][k], ea[k]]) for k in ea}
-                parts[s] = (np.concatenate([parts[s][0], ex_]), np.concatenate([parts[s][1], ey_]), merged)
-    head = None
-    if output == "controls":
-        _, proj, _, psi = control_maps(sig)
-        m = np.concatenate(list(psi[1:-1]), axis=0) @ proj  # interior states per unit delta
-        tr_aux = parts[0][2]
-        head = {"m": m, "p": proj, "s_std": _loss_scale(tr_aux["s_gt"], 2 * dim, dim),
-                "u_std": _loss_scale(tr_aux["u_gt"], dim, dim), "fuel_weight": fuel_weight,
-                "fuel_scale": float(np.abs(tr_aux["u_gt"]).mean())}
-    sizes = {k: int((split == s).sum()) for k, s in (("train", 0), ("val", 1), ("test", 2))}
-    sizes["train_rows"] = int(len(parts[0][0]))
-    sizes["val_rows"] = int(len(parts[1][0]))
-    net, norm, hist = fit(*parts[0][:2], *parts[1][:2], hidden=tuple(hidden), dropout=dropout, seed=seed, lr=lr,
-                          batch_size=batch_size, max_epochs=max_epochs, patience=patience,
-                          weight_decay=weight_decay, max_minutes=max_minutes, progress=True,
-                          aux_tr=parts[0][2] if head else None, aux_va=parts[1][2] if head else None, head=head)
-    name = name or Path(out_dir).name
-    card = {
-        "name": name,
-        "family": family,
-        "role": role,
-        "signature": sig,
-        "agents": n,
-        "horizon": t,
-        "dimensions": dim,
-        "architecture": {
-            "type": "mlp",
-            "structure": structure,
-            "hidden": list(hidden),
-            "n_linear": len(linear_layers(net)),
-            "activation": "relu",
-            "dropout": dropout,
-            "residual": residual,
-            "output": output,
-            "parameters": int(sum(p.numel() for p in net.parameters())),
-        },
-        "features": {
-            "size": int(parts[0][0].shape[1]),
-            "layout": "per agent: start pos, start vel, start acc (0), goal pos, goal vel, goal acc (0); "
-            "then per obstacle: center, radius",
-            "names": feature_layout(1 if structure == "per_agent" else n, dim, 0 if structure == "per_agent"
-                                    else sig["n_obstacles"]),
-        },
-        "targets": {
-            "size": int(parts[0][1].shape[1]),
-            "layout": f"[{'1 (each agent)' if structure == 'per_agent' else n} agent][t=1..{t - 1}][state: "
-            f"{dim} positions then {dim} velocities], row-major; t=0 and t={t} pinned to the boundary states",
-            "residual_of": residual,
-            "output": output,
-            "loss": "MSE of the standardized targets (positions and velocities)" if output == "states" else
-            "MSE of the standardized interior states (positions and velocities) + MSE of the standardized "
-            "controls, through the fixed dynamics layer u = u_me + P delta, x = rollout(u)"
-            + (f" + {fuel_weight} * mean|u| / mean|u_gt|" if fuel_weight else ""),
-        },
-        "normalization": {
-            "inputs": "x_std = (x - norm.x_mean) / norm.x_std (tensors in model.safetensors; std 1 for constants)",
-            "outputs": "y = y_std * norm.y_std + norm.y_mean",
-            "x_std_range": [float(norm["x_std"].min()), float(norm["x_std"].max())],
-            "y_std_range": [float(norm["y_std"].min()), float(norm["y_std"].max())],
-        },
-        "training": {
-            "optimizer": "adam", "lr": lr, "batch_size": batch_size, "max_epochs": max_epochs,
-            "patience": patience, "weight_decay": weight_decay, "seed": seed, "threads": threads,
-            "fuel_weight": fuel_weight,
-            "epochs": hist["epochs"], "best_epoch": hist["best_epoch"], "stopped": hist["stopped"],
-            "best_val_loss": hist["best_val"], "train_s": hist["train_s"],
-            "loss_curve": {"train": [round(v, 6) for v in hist["train"]], "val": [round(v, 6) for v in hist["val"]]},
-        },
-        "data": {
-            "sources": reports,
-            "accept_policy": policy,
-            "limit": limit,
-            "dataset_size": int(len(arrays["seed"])),
-            "split": {"fractions": list(SPLIT) if own_data == "split" else "own data: test only; extra data: "
-                      "train/val by hash (its test hash-split unused)",
-                      "by": "hash of scenario seed (planner.learning.train.split_of)", **sizes},
-            "own_data": own_data,
-        },
-        "code_version": datagen.git_commit(),
-        "command": command,
-        "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-    }
-    out = Path(out_dir)
-    tmp_dir = out if save_model else Path("/tmp") / f"planner-model-{name}-{seed}"
-    save(tmp_dir, net, norm, card)
-    model = load(tmp_dir)
-    metrics = {}
-    for key, s in (("train", 0), ("val", 1), ("test", 2)):
-        sub = {k: v[split == s] for k, v in arrays.items()}
-        if len(sub["seed"]):
-            metrics[key] = evaluate_split(model, sub)
-    card["metrics"] = metrics
+        options["residual"] = residual = "min_energy"  # the dynamics layer starts from the minimum-energy controls
+    split = split_of(arrays["seed"]) if own_data == "split" else np.full(len(arrays["seed"]), TEST)
+    parts = training_parts(arrays, split, sig, family, residual, output, structure, extra)
+    head = controls_head(sig, parts[TRAIN].aux, fuel_weight) if output == "controls" else None
+    sizes = {k: int((split == s).sum()) for k, s in (("train", TRAIN), ("val", VAL), ("test", TEST))}
+    sizes["train_rows"] = int(len(parts[TRAIN].x))
+    sizes["val_rows"] = int(len(parts[VAL].x))
+    net, norm, hist = _fit_parts(parts, head, options)
+    options["name"] = name = name or Path(out_dir).name
+    shapes = {"n_in": int(parts[TRAIN].x.shape[1]), "n_out": int(parts[TRAIN].y.shape[1]),
+              "n_linear": len(linear_layers(net)), "parameters": int(sum(p.numel() for p in net.parameters()))}
+    card = model_card(family, sig, options, shapes, norm, hist,
+                      {"reports": reports, "size": int(len(arrays["seed"])), "sizes": sizes})
+    model_path = Path(out_dir) if save_model else Path("/tmp") / f"planner-model-{name}-{seed}"
+    save(model_path, net, norm, card)
+    card["metrics"] = _score(model_path, arrays, split)
     card["training"]["total_s"] = time.perf_counter() - t_start
-    (tmp_dir / "card.json").write_text(json.dumps(card, indent=2) + "\n")
+    write_card(model_path, card)
     if save_model:
-        annotate(tmp_dir)
-    log.info("trained %s: %s", name, json.dumps(metrics.get("test", {})))
-    return json.loads((tmp_dir / "card.json").read_text())
-
-
-def export_test_split(family: str, data_dir: str | Path, out_path: str | Path | None = None, k: int = 200,
-                      policy: str = "near", all_splits: bool = False) -> dict:
-    """Write the first k test-split instances (by seed) of a dataset, float32 + scenario JSON, to tests/data,
-    with the refiner hash(es) and commit(s) of the datagen run that solved them.
-
-    all_splits: take every instance (for a family whose data only ever tests, e.g. pro-10)."""
-    arrays, report = datagen.load(data_dir, policy=policy)
-    test = (split_of(arrays["seed"]) == 2) | all_splits
-    idx = np.nonzero(test)[0][:k]
-    out_path = Path(out_path or TEST_SPLIT_DIR / f"{family}.npz")
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    scen = [sample(family, int(s)).model_dump_json() for s in arrays["seed"][idx]]
-    np.savez_compressed(
-        out_path,
-        family=np.array(family),
-        seed=arrays["seed"][idx],
-        scenario_json=np.array(scen),
-        features=arrays["features"][idx],
-        states=arrays["states"][idx].astype(np.float32),
-        controls=arrays["controls"][idx].astype(np.float32),
-        fuel=arrays["fuel"][idx],
-        status=arrays["status"][idx],
-        iterations=arrays["iterations"][idx],
-        solve_s=arrays["solve_s"][idx],
-        max_rel_violation=arrays["max_rel_violation"][idx],
-        policy=np.array(policy),
-        # Which refiner version(s) solved this ground truth (sha256 prefix of planner/refiner.py), and the commit.
-        refiner_hashes=np.array(report["refiner_hashes"]),
-        commits=np.array(report["commits"]),
-    )
-    return {"path": str(out_path), "n": int(len(idx)), "bytes": out_path.stat().st_size, "data": report}
-
-
-def load_test_split(family: str, path: str | Path | None = None) -> dict:
-    """The committed test split of a family (arrays; `scenario_json` re-validates to Scenario)."""
-    path = Path(path or TEST_SPLIT_DIR / f"{family}.npz")
-    with np.load(path) as z:
-        out = {k: z[k] for k in z.files}
-    out["states"] = out["states"].astype(np.float64)
-    out["controls"] = out["controls"].astype(np.float64)
-    return out
+        annotate(model_path)
+    log.info("trained %s: %s", name, json.dumps(card["metrics"].get("test", {})))
+    return json.loads((model_path / "card.json").read_text())
 
 
 def sweep(
@@ -491,7 +316,8 @@ def sweep(
                 continue
             card = train(family, data_dir, f"/tmp/sweep-{family}-{depth}x{width}", hidden=(width,) * depth,
                          dropout=dropout, seed=seed, max_epochs=max_epochs, patience=patience, limit=limit,
-                         threads=threads, role="sweep", save_model=False, residual=residual, max_minutes=10)
+                         threads=threads, role="sweep", save_model=False, residual=residual,
+                         max_minutes=SWEEP_MAX_MINUTES)
             te = card["metrics"]["test"]
             results["points"].append({
                 "depth": depth, "width": width, "val_mse": card["training"]["best_val_loss"],
@@ -506,40 +332,6 @@ def sweep(
             out.parent.mkdir(parents=True, exist_ok=True)
             out.write_text(json.dumps(results, indent=2) + "\n")
     return results
-
-def annotate(model_path: str | Path, split_path: str | Path | None = None) -> dict | None:
-    """Record a model's metrics on its family's committed test split in its card (checked by the tests)."""
-    from planner.learning.model import load
-
-    model_path = Path(model_path)
-    card_path = model_path / "card.json"
-    card = json.loads(card_path.read_text())
-    path = Path(split_path or TEST_SPLIT_DIR / f"{card['family']}.npz")
-    if not path.exists():
-        return None
-    split = load_test_split(card["family"], path)
-    model = load(model_path)
-    if card["data"].get("own_data") == "test":
-        # The family's own data only ever tests this model: refresh its count and test metrics as it grows.
-        src = card["data"]["sources"][0]
-        if Path(src["dir"]).exists():
-            arrays, report = datagen.load(src["dir"], policy=card["data"]["accept_policy"])
-            card["data"]["sources"][0] = {"family": src["family"], "dir": src["dir"], **report}
-            card["data"]["dataset_size"] = int(len(arrays["seed"]))
-            card["data"]["split"]["test"] = int(len(arrays["seed"]))
-            card["metrics"]["test"] = evaluate_split(model, arrays)
-    got = evaluate_split(model, {k: split[k] for k in ("features", "states", "fuel")})
-    got["split_file"] = f"tests/data/{path.name}"
-    got["seeds"] = [int(split["seed"][0]), int(split["seed"][-1])]
-    card["metrics"]["committed_test_split"] = got
-    card_path.write_text(json.dumps(card, indent=2) + "\n")
-    return got
-
-
-def annotate_all(model_dir: str | Path = "models") -> None:
-    for card in sorted(Path(model_dir).glob("*/card.json")):
-        annotate(card.parent)
-
 
 def sweep_main(argv: list[str] | None = None) -> int:
     """`planner sweep FAMILY --data DIR [--out reports/sweep.json] [--depths 3,4,...] [--widths 10,...]`."""
@@ -557,6 +349,7 @@ def sweep_main(argv: list[str] | None = None) -> int:
     ap.add_argument("--limit", type=int, default=None)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args(argv)
+    require_train_extra("sweep")
     logging.basicConfig(level=logging.WARNING)
     res = sweep(args.family, args.data, args.out, depths=tuple(int(v) for v in args.depths.split(",")),
                 widths=tuple(int(v) for v in args.widths.split(",")), dropout=args.dropout,
@@ -566,7 +359,7 @@ def sweep_main(argv: list[str] | None = None) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m planner.learning.train FAMILY --data DIR --out models/FAMILY [options]`."""
+    """`planner train FAMILY --data DIR --out planner/models/NAME [options]`."""
     import argparse
     import shlex
     import sys
@@ -595,6 +388,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--own-data", choices=["split", "test"], default="split")
     ap.add_argument("--fuel-weight", type=float, default=0.0)
     args = ap.parse_args(argv)
+    require_train_extra("train")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     card = train(
         args.family, args.data, args.out, hidden=tuple(int(h) for h in args.hidden.split(",")),
