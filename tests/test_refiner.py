@@ -165,15 +165,14 @@ def test_a_long_horizon_warm_start_is_refined_first_on_the_coarse_grid():
 @pytest.mark.parametrize("start_of", ["min_energy", "network"])
 def test_a_long_horizon_warm_start_keeps_the_better_of_its_own_and_the_cold_coarse_plan(start_of):
     from planner.guess import guess, min_energy
-    from planner.learning.report import _scenarios
-    from planner.learning.train import load_test_split
+    from planner.learning.splits import load_test_split, split_scenarios
 
     if start_of == "min_energy":  # obeys the dynamics, but ignores the other agents: its coarse plan wins
         full = sample("pro-10", 1).model_dump()
         s = Scenario.model_validate({**full, "agents": full["agents"][:4]})
         start = min_energy(s)
     else:  # a pro-10 guess whose coarse plan loses to the cold one
-        s = _scenarios(load_test_split("pro-10"), 1)[0]
+        s = split_scenarios(load_test_split("pro-10"), 1)[0]
         g = guess(s)
         start = g.states, g.controls
     coarse = s.model_copy(update={"horizon": s.horizon // 5, "dt": s.dt * 5})
