@@ -19,14 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-try:  # the public API, where there is one
-    from planner import guess, refine, sample
-except ImportError:
-    from planner.families import sample
-    from planner.guess import guess
-    from planner.refiner import refine
-
-from planner.scenario import load_scenario
+from planner import guess, load_scenario, refine, sample
 
 FAMILIES = ("di2d-1", "di2d-10", "pro-1", "pro-10")
 SEED0 = 10_000

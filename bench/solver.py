@@ -18,9 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from planner.families import FAMILIES, sample
+from planner import FAMILIES, SolverStatus, refine, sample
 from planner.reference import cvxpy_scp
-from planner.refiner import SolverStatus, refine
 from planner.sysinfo import cpu_model, load_average
 
 

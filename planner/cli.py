@@ -64,7 +64,7 @@ def _plan_dict(scenario, states, controls, solver: dict | None, extra: dict | No
 
 def cmd_solve(args: argparse.Namespace) -> None:
     from planner.plan import Plan
-    from planner.refiner import RefinerSettings, refine
+    from planner.refine import RefinerSettings, refine
 
     scenario = _scenario_from(_read_json(args.scenario))
     states = controls = None
@@ -114,7 +114,7 @@ def cmd_plot(args: argparse.Namespace) -> None:
 def cmd_demo(args: argparse.Namespace) -> None:
     """Solve one sampled scenario of each family from a cold start and print a summary table."""
     from planner.families import FAMILIES, sample
-    from planner.refiner import refine
+    from planner.refine import refine
 
     print(f"{'family':8} {'agents':>6} {'status':>10} {'feasible':>8} {'fuel':>10} {'SCP it':>6} {'OSQP it':>7} {'ms':>8}")
     for family in FAMILIES:

@@ -13,7 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validat
 
 from planner.families import sample
 from planner.guess import interpolation
-from planner.refiner import RefinerSettings
+from planner import RefinerSettings
 from planner.scenario import Scenario
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]

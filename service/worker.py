@@ -61,7 +61,7 @@ def initialize(nice: int = 0) -> None:
     if nice > 0:
         with contextlib.suppress(OSError):
             os.nice(nice)
-    import planner.refiner  # noqa: F401  (import cost paid at warm-up, not by the first job)
+    import planner.refine  # noqa: F401  (import cost paid at warm-up, not by the first job)
 
 
 def serve(jobs: Any, answers: Any, nice: int = 0) -> None:
@@ -96,7 +96,7 @@ def refine_job(
     time_limit_s: float | None,
 ) -> dict[str, Any]:
     """Refine `scenario` from (states, controls), or from the refiner's cold start when states is None."""
-    from planner.refiner import RefinerSettings, refine
+    from planner import RefinerSettings, refine
     from planner.scenario import Scenario
 
     sc = Scenario.model_validate(scenario)  # limits were checked by the service

@@ -95,7 +95,7 @@ def solve_one(family: str, seed: int) -> dict:
     n, t, nx, nu = scenario.n_agents, scenario.horizon, scenario.nx, scenario.nu
     rec = {"seed": seed, "features": features(scenario)}
     try:
-        from planner.refiner import refine
+        from planner.refine import refine
 
         res = refine(scenario)
         rel = res.metrics.relative_violations

@@ -114,7 +114,7 @@ def hybrid_eval(model, scenarios: list[Scenario], gt_fuel: np.ndarray, recorded:
     test split's datagen records (same refiner run, same instances) instead of solving again. oracle: also
     refine from the ground-truth plan itself (the best any guess could do)."""
     from planner.guess import guess
-    from planner.refiner import refine
+    from planner.refine import refine
 
     rows = {"cold": [], "warm": [], "oracle": []}
     for j, sc in enumerate(scenarios):

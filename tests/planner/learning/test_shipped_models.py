@@ -14,7 +14,7 @@ from planner.learning.card import annotate
 from planner.learning.evaluation import evaluate_split
 from planner.learning.features import signature
 from planner.learning.splits import TEST_SPLIT_DIR
-from planner.refiner import refine
+from planner import refine
 from planner.scenario import Scenario
 from tests.planner.learning.conftest import SHIPPED_FAMILIES
 
