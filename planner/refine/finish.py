@@ -83,7 +83,7 @@ def repair(scenario: Scenario, states: np.ndarray, controls: np.ndarray, maps: H
     """Remove a small overlap exactly: the minimum-norm control change that moves each pair (agent-agent or
     agent-obstacle, any step) closer than required apart along its normal, to first order, while keeping
     every x(T) and every saturated burn; the plan (states, controls) rolled out. The overlaps come from ADMM
-    residuals (about 1e-4 of the distance), so the first-order move is exact to far below the feasibility
+    residuals, small against the distance, so the first-order move is exact to far below the feasibility
     tolerance. None when nothing overlaps, when too much does, or when the change would push a control past
     u_max."""
     s = scenario

@@ -143,7 +143,7 @@ def core_csc(n: int, t: int, nx: int, nu: int, a_nonzero: bytes, b_nonzero: byte
     return out
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: compared by identity
 class CoreData:
     """One scenario's rows that never change: the pattern's key (`shape`, for `core_pattern`/`core_csc`), the
     entries (rows, cols, vals), the row count and bounds (lo, hi), the linear cost q (fuel, and the penalty on

@@ -22,7 +22,7 @@ PARALLEL = 1e-12  # a cross product below this (relative) means the vectors are 
 HEAD_ON = 1e-9  # an offset across the relative motion below this (units of L) is none: a head-on crossing
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: compared by identity
 class Pattern:
     """Candidate rows: agent pairs (K, 3) of (i, j, t), then agent-obstacle pairs (K', 3) of (i, m, t),
     each sorted; the QP's collision rows are in this order."""

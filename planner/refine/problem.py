@@ -19,7 +19,7 @@ from planner.refine.vertex import VertexSearch
 from planner.scenario import Scenario
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: compared by identity
 class Problem:
     """One scenario's refinement problem. a_s, b_s: the dynamics in scaled units (D^-1 A D, D^-1 B u_ref);
     d_agent, d_obs (M,), obs_c (M, dim): required distances and obstacle centres in units of L; d_min: the
