@@ -3,7 +3,7 @@
 # Build context is the repository root:
 #   podman build -f docker/Dockerfile --format docker -t swarm-planner:local .
 # On the build machines (no registry), see docker/README-container.md:
-#   --build-arg BASE_IMAGE=localhost/debian-bookworm:base \
+#   --build-arg BASE_IMAGE=localhost/debian-bookworm:slim \
 #   -v /etc/ssl/certs/ca-certificates.crt:/etc/host-ca.crt:ro -v PIPCONF:/etc/pip.conf:ro
 #
 # Both stages start FROM the same BASE_IMAGE so the venv's python symlink
@@ -20,6 +20,14 @@ ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_DEFAULT_TIMEOUT=180 \
     PYTHONDONTWRITEBYTECODE=1
 
+# strip (binutils), in the build stage only: the wheels' shared libraries carry symbol tables that only a
+# debugger reads.
+RUN set -eu; \
+    if ! command -v strip >/dev/null; then \
+        apt-get update -q; DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends binutils; \
+        rm -rf /var/lib/apt/lists/*; \
+    fi
+
 RUN python3 -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
 
@@ -33,21 +41,28 @@ RUN set -eu; \
 
 # 2) the project itself with its shipped models (package data), no dependency resolution.
 #    README.md is optional in the context (pyproject names it; a stub is written when absent).
-#    Slimming: the dependencies' own test suites, and pip/setuptools (the venv is read-only at run time).
-#    Model files are made world-readable: the service runs as uid 10001 and training writes them 0600.
+#    Slimming: the dependencies' own test suites; symbol tables of shared libraries (not of those auditwheel
+#    patched, with an RPATH or in a *.libs folder: strip breaks their patched layout); pip/setuptools (the
+#    venv is read-only at run time); the bytecode of modules the service never imports (prune_bytecode.py,
+#    which first checks the slimmed venv: a guess, refinements and a plot in-process, then a real server's
+#    /readyz and guess). Model files are made world-readable: the service runs as uid 10001 and training
+#    writes them 0600.
 COPY pyproject.toml README.md* /src/
 COPY planner/ /src/planner/
 COPY service/ /src/service/
+COPY docker/prune_bytecode.py /tmp/prune_bytecode.py
 RUN set -eu; \
     [ -f /src/README.md ] || echo "# swarm-planner" > /src/README.md; \
     pip install --no-deps /src; \
     pip check; \
     sp="$(python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"; \
     find "$sp" -depth -type d -name tests -exec rm -rf {} +; \
+    find "$sp" -type f -name '*.so*' ! -path '*.libs/*' -exec sh -c \
+        'for f; do readelf -d "$f" | grep -qE "RPATH|RUNPATH" || strip --strip-unneeded "$f"; done' sh {} +; \
     python -m pip uninstall -q -y pip setuptools wheel 2>/dev/null || true; \
     rm -rf "$sp"/_distutils_hack "$sp"/distutils-precedence.pth; \
     chmod -R a+rX,go-w "$sp/planner/models"; \
-    python -c 'import sys, planner, service.app; from planner.guess import load_models; assert "torch" not in sys.modules; print("models", len(load_models()))'
+    cd /tmp && MPLCONFIGDIR=/tmp/matplotlib python /tmp/prune_bytecode.py; rm -rf /tmp/prune_bytecode.py /tmp/matplotlib
 
 # ---------------------------------------------------------------- final stage
 FROM ${BASE_IMAGE} AS final

@@ -4,7 +4,7 @@
 # size, and stop/remove the container on exit.
 #
 # Environment knobs:
-#   IMAGE=swarm-planner:local  BASE_IMAGE=localhost/debian-bookworm:base (built by make-base.sh if missing;
+#   IMAGE=swarm-planner:local  BASE_IMAGE=localhost/debian-bookworm:slim (built by make-base.sh if missing;
 #   set BASE_IMAGE=python:3.11-slim where a registry is reachable)  HOST_PORT=8001  READY_TIMEOUT_S=120
 #   SKIP_BUILD=1 (reuse an existing image)  PYTHON=python3
 set -euo pipefail
@@ -14,7 +14,7 @@ ROOT="$(cd "$HERE/.." && pwd)"
 export CONTAINERS_CONF="${CONTAINERS_CONF:-$HERE/containers.conf}"
 
 IMAGE="${IMAGE:-swarm-planner:local}"
-BASE_IMAGE="${BASE_IMAGE:-localhost/debian-bookworm:base}"
+BASE_IMAGE="${BASE_IMAGE:-localhost/debian-bookworm:slim}"
 HOST_PORT="${HOST_PORT:-8001}"
 READY_TIMEOUT_S="${READY_TIMEOUT_S:-120}"
 PYTHON="${PYTHON:-python3}"

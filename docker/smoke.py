@@ -4,8 +4,9 @@
     python3 docker/smoke.py http://127.0.0.1:8001 [--families di2d-1 pro-1] [--api-key KEY]
 
 For each family: GET /v1/scenarios/sample?family=F&seed=1, POST /v1/plans {"scenario": ...}
-(expects 202 with an instant `guess`), then long-polls GET /v1/plans/{id}?wait=30 until the job
-succeeded and checks refined.metrics.feasible is true. Also checks /healthz, /readyz and /metrics.
+(expects 202 with an instant `guess` from a shipped network, unless --allow-fallback), then long-polls
+GET /v1/plans/{id}?wait=30 until the job succeeded and checks refined.metrics.feasible is true.
+Also checks /healthz, /readyz and /metrics.
 Exit status 0 when everything passed, 1 otherwise (with a message per failure).
 Only loopback URLs are accepted.
 """
@@ -75,7 +76,7 @@ def _job_id(body: dict) -> str:
     raise CheckError(f"202 body has no job id: {_short(body)}")
 
 
-def check_family(c: Client, family: str, seed: int) -> dict:
+def check_family(c: Client, family: str, seed: int, need_network: bool = True) -> dict:
     t0 = time.monotonic()
     q = urllib.parse.urlencode({"family": family, "seed": seed})
     status, body = c.request("GET", f"/v1/scenarios/sample?{q}")
@@ -90,6 +91,9 @@ def check_family(c: Client, family: str, seed: int) -> dict:
         raise CheckError(f"POST /v1/plans {family}: expected 202, got {status}: {_short(body)}")
     if not body.get("guess"):
         raise CheckError(f"POST /v1/plans {family}: 202 without `guess`: {_short(body)}")
+    source = body["guess"].get("source") if isinstance(body["guess"], dict) else None
+    if need_network and source != "mlp":
+        raise CheckError(f"POST /v1/plans {family}: guess source {source!r}, not a shipped network's ('mlp')")
     job = _job_id(body)
 
     deadline = time.monotonic() + JOB_DEADLINE_S
@@ -126,6 +130,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--families", nargs="+", default=FAMILIES)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--api-key", default=os.environ.get("PLANNER_API_KEY"))
+    ap.add_argument("--allow-fallback", action="store_true",
+                    help="accept a straight-line guess (a service without models); by default the guess must be a network's")
     args = ap.parse_args(argv)
     c = Client(args.base_url, args.api_key)
 
@@ -140,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
 
     for family in args.families:
         try:
-            r = check_family(c, family, args.seed)
+            r = check_family(c, family, args.seed, need_network=not args.allow_fallback)
             print(
                 f"smoke: ok   {family:8s} job={r['job']} POST {r['post_ms']:.0f} ms, "
                 f"refined after {r['total_s']:.1f} s ({r['polls']} poll(s))"

@@ -8,13 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from planner import refine
 from planner.families import sample
 from planner.guess import DEFAULT_MODEL_DIR, controls_from_states, guess, interpolation, load_models
 from planner.learning.card import annotate
 from planner.learning.evaluation import evaluate_split
 from planner.learning.features import signature
 from planner.learning.splits import TEST_SPLIT_DIR
-from planner import refine
 from planner.scenario import Scenario
 from tests.planner.learning.conftest import SHIPPED_FAMILIES
 
