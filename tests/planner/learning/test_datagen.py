@@ -9,6 +9,7 @@ from planner.learning.features import features
 
 
 def test_datagen_shards_resume_and_count_every_outcome(tmp_path):
+    pytest.importorskip("tqdm")  # the train extra
     out = tmp_path / "di2d-1"
     res = datagen.run("di2d-1", 3, seed=7, out_dir=out, workers=1, shard_size=2, progress=False)
     assert res.solved_now == 3 and sorted(p.name for p in out.glob("shard_*.npz")) == [
@@ -26,6 +27,7 @@ def test_datagen_shards_resume_and_count_every_outcome(tmp_path):
 
 
 def test_a_lost_shard_is_solved_again_and_a_larger_n_extends_the_dataset(tmp_path):
+    pytest.importorskip("tqdm")
     out = tmp_path / "d"
     datagen.run("di2d-1", 4, seed=0, out_dir=out, workers=1, shard_size=2, progress=False)
     first = dict(np.load(out / "shard_00000001.npz"))
@@ -41,6 +43,7 @@ def test_a_lost_shard_is_solved_again_and_a_larger_n_extends_the_dataset(tmp_pat
 
 
 def test_recorded_plans_are_the_refiners_and_their_fuel_is_their_l1_thrust(tmp_path):
+    pytest.importorskip("tqdm")
     datagen.run("pro-1", 2, seed=3, out_dir=tmp_path, workers=1, shard_size=2, progress=False)
     arrays, _ = datagen.load(tmp_path, policy="feasible")
     sc = sample("pro-1", int(arrays["seed"][0]))

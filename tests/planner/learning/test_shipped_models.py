@@ -3,6 +3,7 @@ committed test splits, their guesses, and refinement warm-started from them."""
 
 import json
 import shutil
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -40,8 +41,16 @@ def test_shipped_models_have_test_splits_within_budget(models):
 def test_the_models_ship_inside_the_package():
     import planner
 
-    assert MODELS.is_relative_to(Path(planner.__file__).parent)
+    package = Path(planner.__file__).parent
+    assert MODELS.is_relative_to(package)
     assert len(list(MODELS.glob("*/card.json"))) == len(list(MODELS.glob("*/model.safetensors"))) > 0
+    pyproject = package.parent / "pyproject.toml"
+    if not pyproject.exists():
+        pytest.skip("an installed package: the models found above are the ones it ships")
+    # every model file is package data, so `pip install .` (no editable install) serves the same models
+    patterns = tomllib.loads(pyproject.read_text())["tool"]["setuptools"]["package-data"]["planner"]
+    shipped = {p for pattern in patterns for p in package.glob(pattern)}
+    assert {p for p in MODELS.rglob("*") if p.is_file()} <= shipped
 
 
 @pytest.mark.parametrize("family", SHIPPED_FAMILIES)

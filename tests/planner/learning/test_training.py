@@ -18,6 +18,7 @@ from planner.learning.splits import TEST, TRAIN, VAL, split_of
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
     """Fourteen solved di2d-1 instances (enough for all three splits)."""
+    pytest.importorskip("tqdm")  # datagen's progress bar: the train extra
     out = tmp_path_factory.mktemp("data") / "di2d-1"
     datagen.run("di2d-1", 14, seed=0, out_dir=out, workers=1, shard_size=7, progress=False)
     return out
