@@ -23,9 +23,11 @@ from planner.learning.features import signature
 from planner.learning.report_figures import fig_fuel_sizes, fig_paths_2d, fig_paths_3d, fig_sweep
 from planner.learning.report_measure import baseline_eval, gt_hashes, hybrid_eval, network_eval
 from planner.learning.splits import load_test_split, split_scenarios
+from planner.learning.train import SWEEP_PATH
 from planner.sysinfo import cpu_model, load_average
 
 FAMILIES = ("di2d-1", "di2d-10", "pro-1", "pro-10")
+REPORT_PATH = Path(__file__).resolve().parents[2] / "reports" / "paper.md"
 # The paper's own results, quoted for the side-by-side rows.
 PAPER = {
     "di2d-1": {"rmse": "0.0129 ± 0.0088", "fuel": "n/a", "time": "5e-4 s per sample vs a few seconds (~1000x)",
@@ -385,8 +387,8 @@ def _targets_section(doc: Doc) -> None:
     doc.numbers["targets"] = [{"target": n, "value": v, "met": bool(ok)} for n, v, ok, _ in tg]
 
 
-def build(out: str | Path = "reports/paper.md", model_dir: str | Path = DEFAULT_MODEL_DIR,
-          hybrid_n: dict | None = None, sweep_path: str | Path = "reports/sweep.json") -> dict:
+def build(out: str | Path = REPORT_PATH, model_dir: str | Path = DEFAULT_MODEL_DIR,
+          hybrid_n: dict | None = None, sweep_path: str | Path = SWEEP_PATH) -> dict:
     """Regenerate the report; returns the numbers it printed (also written to reports/paper.json)."""
     import matplotlib
 
@@ -428,7 +430,7 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
 
     ap = argparse.ArgumentParser(prog="planner report")
-    ap.add_argument("--out", default="reports/paper.md")
+    ap.add_argument("--out", default=str(REPORT_PATH))
     ap.add_argument("--models", default=str(DEFAULT_MODEL_DIR))
     args = ap.parse_args(argv)
     build(args.out, args.models)

@@ -37,6 +37,7 @@ _TINY = 1e-300  # guards a floor against an all-zero quantity
 LOG_EVERY_EPOCHS = 10
 MIN_TRAIN_INSTANCES = 10  # fewer accepted instances cannot fill three splits
 SWEEP_MAX_MINUTES = 10  # per grid point
+SWEEP_PATH = Path(__file__).resolve().parents[2] / "reports" / "sweep.json"  # read by the report
 
 
 def _set_threads(threads: int) -> None:
@@ -292,7 +293,7 @@ def train(
 def sweep(
     family: str,
     data_dir: str | Path,
-    out: str | Path = "reports/sweep.json",
+    out: str | Path = SWEEP_PATH,
     depths: tuple[int, ...] = (3, 4, 6, 8, 12),
     widths: tuple[int, ...] = (10, 50, 100, 200),
     dropout: float = 0.5,
@@ -340,7 +341,7 @@ def sweep_main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="planner sweep")
     ap.add_argument("family")
     ap.add_argument("--data", required=True)
-    ap.add_argument("--out", default="reports/sweep.json")
+    ap.add_argument("--out", default=str(SWEEP_PATH))
     ap.add_argument("--depths", default="3,4,6,8,10,12")
     ap.add_argument("--widths", default="10,25,50,100,150,200")
     ap.add_argument("--dropout", type=float, default=0.5)
