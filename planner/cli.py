@@ -70,12 +70,11 @@ def cmd_solve(args: argparse.Namespace) -> None:
     states = controls = None
     source = "interpolation"
     if args.init == "mlp":
-        from planner import guess as guess_mod
+        from planner.guess import guess, refine_start
 
-        g = guess_mod.guess(scenario, model_dir=args.models)
+        g = guess(scenario, model_dir=args.models)
         source = g.source
-        if g.source == "mlp":  # the straight-line fallback is a worse start than the refiner's own cold start
-            states, controls = g.states, g.controls
+        states, controls = refine_start(g) or (None, None)
     elif args.init != "interpolation":
         init = Plan.from_dict(_read_json(args.init))
         if init.scenario.n_agents != scenario.n_agents or init.scenario.horizon != scenario.horizon:

@@ -169,3 +169,16 @@ def guess(scenario: Scenario, model_dir: str | Path | None = None, model: str | 
         controls = m.controls(states)  # least squares on the dynamics (exact for dynamics-layer models)
         latency = (time.perf_counter() - t0) * 1e3
     return Guess("mlp", m.family, m.name, states, controls, evaluate(scenario, states, controls), latency)
+
+
+def refine_start(g: Guess, warm_start: bool = True) -> tuple[np.ndarray, np.ndarray] | None:
+    """The iterate to refine from, given a guess: its (states (N, T+1, nx), controls (N, T, nu)) when
+    `warm_start` is asked for and the guess came from a network, else None (the refiner's own cold start).
+
+    Why only a network's guess: the straight-line fallback is a worse start than the refiner's cold start,
+    which replaces that line by the collision-free optimum (or a coarse-grid solve) before linearizing. The
+    CLI, the service's routes and its restart recovery all decide with this one function.
+    """
+    if warm_start and g.source == "mlp":
+        return g.states, g.controls
+    return None

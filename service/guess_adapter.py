@@ -1,30 +1,28 @@
-"""Adapter between the service and the library's initial guess; nothing here plans.
+"""The service's side of the library's initial guess: load the models once, guess, and encode the guess.
 
-When `planner.guess` has `guess(...)` (the learned MLP guess, with its own interpolation fallback for
-scenarios no model covers), it is used; otherwise `planner.guess.interpolation`, reported as
-``source: "interpolation"``. Models are loaded once at startup (`planner.guess.load_models(model_dir)`).
-The library's guess is called with ``model_dir=`` or ``models=``, whichever its signature takes.
+`planner.guess` does the work (model choice, numpy inference, its own straight-line fallback for
+scenarios no model covers). The only case handled here is a model folder that failed to load at startup:
+the service is then not ready, and guesses are the straight line.
 """
 
 from __future__ import annotations
 
-import inspect
-import sys
 import time
-from dataclasses import asdict, dataclass, field, is_dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-import planner.guess  # noqa: F401  (the module; `planner.guess` the attribute is the public function)
-from planner.metrics import Metrics, evaluate
-from planner.scenario import Scenario
+from planner import Guess, Scenario, evaluate, guess
+from planner.guess import interpolation, model_infos
 
-library_guess = sys.modules["planner.guess"]
+MLP = "mlp"  # Guess.source of a network's guess
+INTERPOLATION = "interpolation"  # Guess.source of the straight-line fallback
+NOT_LOADED = "the guess models did not load; straight-line interpolation"
 
 INTERPOLATION_CARD = {
-    "name": "interpolation",
+    "name": INTERPOLATION,
     "family": "all",
     "role": "fallback",
     "description": "straight line from start to goal, least-squares controls (planner.guess.interpolation); "
@@ -34,92 +32,43 @@ INTERPOLATION_CARD = {
 
 @dataclass
 class LoadedModels:
-    """What the service loaded; `handle` is whatever the library's load_models returned."""
+    """The models found in `model_dir` (cards without weights; the library caches the weights)."""
 
-    source: str  # "mlp" when a learned guess is available, else "interpolation"
     model_dir: str
-    handle: Any = None
     cards: list[dict[str, Any]] = field(default_factory=list)
+    source: str = MLP
 
     @property
     def count(self) -> int:
         return len(self.cards)
 
 
-def _guess_fn():
-    return getattr(library_guess, "guess", None)
-
-
-def _jsonable(obj: Any) -> Any:
-    if is_dataclass(obj) and not isinstance(obj, type):
-        return {k: _jsonable(v) for k, v in asdict(obj).items()}
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, Path):
-        return str(obj)
-    if isinstance(obj, np.ndarray | np.generic):
-        return obj.tolist()
-    return obj
-
-
-def _cards(model_dir: str, handle: Any) -> list[dict[str, Any]]:
-    infos = getattr(library_guess, "model_infos", None)
-    if infos is not None:
-        return [_jsonable(i) for i in infos(model_dir)]
-    out = []
-    for m in handle or []:
-        card = getattr(m, "card", None)
-        out.append({"name": getattr(m, "name", str(m)), "family": getattr(m, "family", None),
-                    "card": _jsonable(card) if card is not None else None})
-    return out
-
-
 def load_models(model_dir: str | Path) -> LoadedModels:
     """Load the guess models once; raises if the library's loader fails (the service is then not ready)."""
-    model_dir = str(model_dir)
-    if _guess_fn() is None:
-        return LoadedModels(source="interpolation", model_dir=model_dir, cards=[INTERPOLATION_CARD])
-    loader = getattr(library_guess, "load_models", None)
-    handle = loader(model_dir) if loader is not None else None
-    return LoadedModels(source="mlp", model_dir=model_dir, handle=handle, cards=_cards(model_dir, handle))
+    cards = [{**asdict(info), "path": str(info.path)} for info in model_infos(model_dir)]
+    return LoadedModels(model_dir=str(model_dir), cards=cards)
 
 
-def _call_library(fn, scenario: Scenario, models: LoadedModels) -> Any:
-    params = inspect.signature(fn).parameters
-    if "model_dir" in params:
-        return fn(scenario, model_dir=models.model_dir)
-    if "models" in params:
-        return fn(scenario, models=models.handle)
-    return fn(scenario)
-
-
-def make_guess(scenario: Scenario, models: LoadedModels | None) -> dict[str, Any]:
-    """The instant trajectory: {"source", "states", "controls", "metrics", "latency_ms", ...} (numpy arrays)."""
-    fn = _guess_fn()
-    if fn is None or models is None or models.source != "mlp":
-        t0 = time.perf_counter()
-        states, controls = library_guess.interpolation(scenario)
-        latency_ms = (time.perf_counter() - t0) * 1e3
-        return {"source": "interpolation", "states": states, "controls": controls,
-                "metrics": evaluate(scenario, states, controls).to_dict(), "latency_ms": latency_ms}
+def make_guess(scenario: Scenario, models: LoadedModels | None) -> Guess:
+    """The instant trajectory: the library's guess, or the straight line when the models did not load."""
+    if models is not None:
+        return guess(scenario, model_dir=models.model_dir)
     t0 = time.perf_counter()
-    result = _call_library(fn, scenario, models)
-    elapsed_ms = (time.perf_counter() - t0) * 1e3
-    if isinstance(result, tuple):  # (states, controls[, source])
-        states, controls = np.asarray(result[0], float), np.asarray(result[1], float)
-        out = {"source": result[2] if len(result) > 2 else "mlp", "latency_ms": elapsed_ms}
-        metrics: Any = None
-    else:  # planner.guess.Guess
-        states, controls = np.asarray(result.states, float), np.asarray(result.controls, float)
-        out = {"source": result.source, "latency_ms": float(getattr(result, "latency_ms", elapsed_ms))}
-        for key in ("family", "model", "message"):
-            if hasattr(result, key):
-                out[key] = getattr(result, key)
-        metrics = getattr(result, "metrics", None)
-    if metrics is None:
-        metrics = evaluate(scenario, states, controls)
-    out.update(states=states, controls=controls,
-               metrics=metrics.to_dict() if isinstance(metrics, Metrics) else metrics)
-    return out
+    states, controls = interpolation(scenario)
+    latency_ms = (time.perf_counter() - t0) * 1e3
+    return Guess(INTERPOLATION, None, None, states, controls, evaluate(scenario, states, controls), latency_ms,
+                 NOT_LOADED)
+
+
+def guess_document(g: Guess) -> dict[str, Any]:
+    """The JSON-ready guess section of an answer (numpy arrays, encoded by `service.jsonio`)."""
+    return {"source": g.source, "states": g.states, "controls": g.controls, "metrics": g.metrics.to_dict(),
+            "latency_ms": g.latency_ms, "family": g.family, "model": g.model, "message": g.message}
+
+
+def guess_from_document(scenario: Scenario, doc: dict[str, Any]) -> Guess:
+    """A stored guess section back as a `Guess` (restart recovery); its metrics are recomputed."""
+    states = np.asarray(doc["states"], dtype=float)
+    controls = np.asarray(doc["controls"], dtype=float)
+    return Guess(doc["source"], doc.get("family"), doc.get("model"), states, controls,
+                 evaluate(scenario, states, controls), float(doc.get("latency_ms") or 0.0), doc.get("message") or "")

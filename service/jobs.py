@@ -1,8 +1,12 @@
 """Plan jobs: admission to the bounded queue, dispatch to the worker slots, cancel, timeout, restart recovery.
 
 A job is written to the store as ``queued`` before the 202 answer leaves, so an accepted plan is never
-lost: on startup, jobs left ``queued`` are run again and jobs left ``running`` (the service died under
-them) are marked ``failed`` with the reason. On a graceful shutdown running jobs go back to ``queued``.
+lost: on startup, jobs left ``queued`` are run again (from the start `planner.guess.refine_start` picks for
+their stored guess, as for a new plan) and jobs left ``running`` (the service died under them) are marked
+``failed`` with the reason. On a graceful shutdown running jobs go back to ``queued``.
+
+What a worker runs is `refine_job` (default `service.worker.refine_job`); tests inject a deliberately slow
+one, so that no test depends on how long a real refinement takes.
 """
 
 from __future__ import annotations
@@ -13,15 +17,21 @@ import logging
 import math
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Any
 
 import numpy as np
 
+from planner import Scenario
+from planner.guess import refine_start
 from service import jsonio, worker
+from service.core.status import REJECTED, TERMINAL, JobStatus
+from service.guess_adapter import guess_from_document
 from service.metrics import ServiceMetrics
 from service.pool import RefinePool, WorkerDied, WorkerError, WorkerSlot, WorkerTimeout
-from service.store import TERMINAL, JobStore
+from service.store import JobStore
 
 log = logging.getLogger("service.jobs")
 
@@ -29,6 +39,22 @@ log = logging.getLogger("service.jobs")
 # timeout; the worker is killed at the timeout itself.
 SOFT_LIMIT_SHARE = 0.75
 RESTART_REASON = "interrupted by restart: the service stopped while this plan was being refined"
+RETRY_AFTER_MAX_S = 60  # Retry-After never asks a client to wait longer than this
+REFINE_S_PRIOR = 1.0  # the refine-time estimate behind Retry-After before any plan has finished
+REFINE_S_MEMORY = 0.8  # weight of the previous estimate in its moving average
+SWEEP_PERIOD_S = (0.5, 60.0)  # bounds of the TTL sweeper's period (a quarter of the TTL)
+
+Start = tuple[np.ndarray, np.ndarray]  # (states (N, T+1, nx), controls (N, T, nu)) to refine from
+RefineJob = Callable[..., dict[str, Any]]  # (scenario, states, controls, max_iterations, time_limit_s) -> refined
+
+
+class Failure(StrEnum):
+    """Why a job failed; the synchronous route maps it to its HTTP status."""
+
+    TIMEOUT = "timeout"
+    WORKER = "worker"
+    ERROR = "error"
+    SHUTDOWN = "shutdown"
 
 
 class QueueFull(Exception):
@@ -42,17 +68,16 @@ class Job:
     id: str
     scenario: dict[str, Any]  # JSON-ready, defaults resolved
     options: dict[str, Any]  # warm_start, max_iterations, timeout_s (resolved)
-    init_states: np.ndarray | None
-    init_controls: np.ndarray | None
+    start: Start | None  # None: the refiner's own cold start
     guess_ms: float
     persist: bool = True
     created: float = field(default_factory=time.time)
-    status: str = "queued"
+    status: JobStatus = JobStatus.QUEUED
     started: float | None = None
     finished: float | None = None
     refined: bytes | None = None  # encoded refined section once succeeded
     error: str | None = None
-    failure: str | None = None  # why it failed: "timeout", "worker", "error", "shutdown"
+    failure: Failure | None = None
     cancel_requested: bool = False
     slot: WorkerSlot | None = None
     done: asyncio.Event = field(default_factory=asyncio.Event)
@@ -69,18 +94,33 @@ def new_id() -> str:
     return uuid.uuid4().hex
 
 
+def recovered_job(row: dict[str, Any]) -> Job:
+    """The job of a stored row left ``queued``, started as a new plan is: from the stored guess only where
+    `refine_start` says so (a network's guess, and warm_start asked for), else from the cold start."""
+    options = jsonio.loads(row["options"])
+    scenario = jsonio.loads(row["scenario"])
+    timings = jsonio.loads(row["timings"]) if row["timings"] else {}
+    start = None
+    if row["guess"]:
+        g = guess_from_document(Scenario.model_validate(scenario), jsonio.loads(row["guess"]))
+        start = refine_start(g, options.get("warm_start", True))
+    return Job(id=row["id"], scenario=scenario, options=options, start=start,
+               guess_ms=float(timings.get("guess_ms") or 0.0), created=row["created"])
+
+
 class JobManager:
     def __init__(self, store: JobStore, pool: RefinePool, metrics: ServiceMetrics, queue_size: int,
-                 result_ttl_s: float):
+                 result_ttl_s: float, refine_job: RefineJob = worker.refine_job):
         self.store = store
         self.pool = pool
         self.metrics = metrics
         self.capacity = queue_size
         self.ttl_s = result_ttl_s
+        self.refine_job = refine_job
         self._live: dict[str, Job] = {}  # queued or running
         self._queue: asyncio.Queue[Job] = asyncio.Queue()
         self._tasks: list[asyncio.Task] = []
-        self._refine_s = 1.0  # moving average, for Retry-After
+        self._refine_s = REFINE_S_PRIOR  # moving average, for Retry-After
         metrics.queue_capacity.set(queue_size)
 
     # ----- admission -----
@@ -95,8 +135,8 @@ class JobManager:
         if n >= self.capacity:
             workers = max(len(self.pool.slots), 1)
             retry = math.ceil(self._refine_s * (n - self.capacity + 1) / workers)
-            self.metrics.jobs.labels("rejected").inc()
-            raise QueueFull(n, self.capacity, min(max(retry, 1), 60))
+            self.metrics.jobs.labels(REJECTED).inc()
+            raise QueueFull(n, self.capacity, min(max(retry, 1), RETRY_AFTER_MAX_S))
 
     def submit(self, job: Job, guess_json: bytes | None, scenario_json: bytes) -> dict[str, Any]:
         """Accept a job (call check_capacity first); returns the stored row. Nothing awaits in between."""
@@ -104,7 +144,7 @@ class JobManager:
         if job.persist:
             row = {
                 "id": job.id,
-                "status": "queued",
+                "status": JobStatus.QUEUED,
                 "created": job.created,
                 "updated": job.created,
                 "scenario": scenario_json.decode(),
@@ -121,7 +161,7 @@ class JobManager:
     def _enqueue(self, job: Job) -> None:
         self._live[job.id] = job
         self._queue.put_nowait(job)
-        self.metrics.jobs.labels("queued").inc()
+        self.metrics.jobs.labels(JobStatus.QUEUED).inc()
         self.metrics.queue_depth.set(len(self._live))
 
     def live(self, job_id: str) -> Job | None:
@@ -144,42 +184,32 @@ class JobManager:
                 await t
         self._tasks.clear()
         for job in list(self._live.values()):
-            if job.status == "running" and job.persist:
+            if job.status == JobStatus.RUNNING and job.persist:
                 # Run again on the next start rather than lose it.
-                self.store.update(job.id, status="queued")
+                self.store.update(job.id, status=JobStatus.QUEUED)
             elif not job.persist:
-                self._finish(job, "failed", error="the service is shutting down", failure="shutdown")
+                self._finish(job, JobStatus.FAILED, error="the service is shutting down", failure=Failure.SHUTDOWN)
         await self.pool.close()
 
     def _recover(self) -> None:
         for row in self.store.unfinished():
-            if row["status"] == "running":
-                self.store.update(row["id"], status="failed", error=RESTART_REASON)
-                self.metrics.jobs.labels("failed").inc()
+            if row["status"] == JobStatus.RUNNING:
+                self.store.update(row["id"], status=JobStatus.FAILED, error=RESTART_REASON)
+                self.metrics.jobs.labels(JobStatus.FAILED).inc()
                 log.warning("plan %s: %s", row["id"], RESTART_REASON)
                 continue
             try:
-                options = jsonio.loads(row["options"])
-                guess = jsonio.loads(row["guess"]) if row["guess"] else None
-                timings = jsonio.loads(row["timings"]) if row["timings"] else {}
-                warm = options.get("warm_start", True) and guess is not None
-                job = Job(
-                    id=row["id"],
-                    scenario=jsonio.loads(row["scenario"]),
-                    options=options,
-                    init_states=np.asarray(guess["states"], dtype=float) if warm else None,
-                    init_controls=np.asarray(guess["controls"], dtype=float) if warm else None,
-                    guess_ms=float(timings.get("guess_ms") or 0.0),
-                    created=row["created"],
-                )
+                job = recovered_job(row)
             except Exception as exc:  # a row this version cannot read: fail it, with the reason
-                self.store.update(row["id"], status="failed", error=f"could not be re-queued after restart: {exc}")
+                self.store.update(row["id"], status=JobStatus.FAILED,
+                                  error=f"could not be re-queued after restart: {exc}")
                 continue
             log.info("plan %s re-queued after restart", job.id)
             self._enqueue(job)
 
     async def _sweep_loop(self) -> None:
-        period = min(60.0, max(0.5, self.ttl_s / 4))
+        low, high = SWEEP_PERIOD_S
+        period = min(high, max(low, self.ttl_s / 4))
         while True:
             with contextlib.suppress(Exception):
                 n = self.store.expire(self.ttl_s)
@@ -194,7 +224,7 @@ class JobManager:
             await slot.ready.wait()
             self.metrics.workers_alive.set(self.pool.alive)
             job = await self._queue.get()
-            if job.status != "queued":  # cancelled while queued
+            if job.status != JobStatus.QUEUED:  # cancelled while queued
                 continue
             if not slot.alive:  # the slot died between ready and get: give the job to the next free slot
                 self._queue.put_nowait(job)
@@ -206,52 +236,47 @@ class JobManager:
             except Exception as exc:  # e.g. the store failed: fail this job, keep the slot serving
                 log.exception("plan %s: dispatch failed", job.id)
                 with contextlib.suppress(Exception):
-                    self._finish(job, "failed", error=f"internal error while running the plan: {exc}",
-                                 failure="error")
+                    self._finish(job, JobStatus.FAILED, error=f"internal error while running the plan: {exc}",
+                                 failure=Failure.ERROR)
             self.metrics.workers_alive.set(self.pool.alive)
 
     async def _run(self, job: Job, slot: WorkerSlot) -> None:
-        job.status = "running"
+        job.status = JobStatus.RUNNING
         job.started = time.time()
         job.slot = slot
         if job.persist:
-            self.store.update(job.id, status="running", timings=jsonio.dumps(job.timings()).decode())
-        self.metrics.jobs.labels("running").inc()
+            self.store.update(job.id, status=JobStatus.RUNNING, timings=jsonio.dumps(job.timings()).decode())
+        self.metrics.jobs.labels(JobStatus.RUNNING).inc()
         self.metrics.jobs_running.inc()
         timeout = float(job.options["timeout_s"])
+        states, controls = job.start if job.start is not None else (None, None)
         try:
-            out = await slot.run(
-                worker.refine_job,
-                job.scenario,
-                job.init_states,
-                job.init_controls,
-                int(job.options["max_iterations"]),
-                timeout * SOFT_LIMIT_SHARE,
-                timeout=timeout,
-            )
+            out = await slot.run(self.refine_job, job.scenario, states, controls, int(job.options["max_iterations"]),
+                                 timeout * SOFT_LIMIT_SHARE, timeout=timeout)
         except asyncio.CancelledError:
             raise
         except WorkerTimeout as exc:
-            self._finish(job, "failed", error=str(exc), failure="timeout")
+            self._finish(job, JobStatus.FAILED, error=str(exc), failure=Failure.TIMEOUT)
         except WorkerDied as exc:
-            self._finish(job, "failed", error=str(exc), failure="worker")
+            self._finish(job, JobStatus.FAILED, error=str(exc), failure=Failure.WORKER)
         except WorkerError as exc:
-            self._finish(job, "failed", error=f"refinement error: {exc}", failure="error")
+            self._finish(job, JobStatus.FAILED, error=f"refinement error: {exc}", failure=Failure.ERROR)
         except Exception as exc:
             log.exception("plan %s: refinement raised", job.id)
-            self._finish(job, "failed", error=f"refinement error: {type(exc).__name__}: {exc}", failure="error")
+            self._finish(job, JobStatus.FAILED, error=f"refinement error: {type(exc).__name__}: {exc}",
+                         failure=Failure.ERROR)
         else:
             elapsed = time.time() - job.started
-            self._refine_s = 0.8 * self._refine_s + 0.2 * elapsed
+            self._refine_s = REFINE_S_MEMORY * self._refine_s + (1 - REFINE_S_MEMORY) * elapsed
             self.metrics.refine_latency.observe(elapsed)
             self.metrics.refine_iterations.observe(out["solver"]["iterations"])
-            self._finish(job, "succeeded", refined=jsonio.dumps(out))
+            self._finish(job, JobStatus.SUCCEEDED, refined=jsonio.dumps(out))
         finally:
             self.metrics.jobs_running.dec()
             job.slot = None
 
-    def _finish(self, job: Job, status: str, refined: bytes | None = None, error: str | None = None,
-                failure: str | None = None) -> None:
+    def _finish(self, job: Job, status: JobStatus, refined: bytes | None = None, error: str | None = None,
+                failure: Failure | None = None) -> None:
         if job.status in TERMINAL:  # e.g. cancelled while running: the worker's death is expected
             return
         job.status = status
@@ -280,8 +305,8 @@ class JobManager:
         """Cancel a queued or running job; a running job's worker process is stopped."""
         if job.status in TERMINAL:
             return
-        slot = job.slot if job.status == "running" else None
+        slot = job.slot if job.status == JobStatus.RUNNING else None
         job.cancel_requested = True
-        self._finish(job, "cancelled", error=reason)
+        self._finish(job, JobStatus.CANCELLED, error=reason)
         if slot is not None:
             slot.kill()

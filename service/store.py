@@ -11,6 +11,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from service.core.status import TERMINAL, UNFINISHED
+
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
     id       TEXT PRIMARY KEY,
@@ -29,7 +31,12 @@ CREATE INDEX IF NOT EXISTS jobs_updated ON jobs (updated);
 """
 
 COLUMNS = ("id", "status", "created", "updated", "scenario", "options", "guess", "refined", "timings", "error")
-TERMINAL = ("succeeded", "failed", "cancelled")
+BUSY_TIMEOUT_MS = 5000  # waits on another connection's write lock (a second process on the same file)
+
+
+def _placeholders(values: frozenset) -> tuple[str, list[str]]:
+    ordered = sorted(values)
+    return ", ".join("?" * len(ordered)), ordered
 
 
 class JobStore:
@@ -41,7 +48,7 @@ class JobStore:
         self._db.row_factory = sqlite3.Row
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=NORMAL")  # durable across a crash of the process
-        self._db.execute("PRAGMA busy_timeout=5000")
+        self._db.execute(f"PRAGMA busy_timeout={BUSY_TIMEOUT_MS}")
         self._db.executescript(SCHEMA)
 
     def close(self) -> None:
@@ -73,17 +80,15 @@ class JobStore:
 
     def unfinished(self) -> list[dict[str, Any]]:
         """Jobs left queued or running, oldest first."""
-        rows = self._db.execute(
-            "SELECT * FROM jobs WHERE status IN ('queued', 'running') ORDER BY created"
-        ).fetchall()
+        marks, statuses = _placeholders(UNFINISHED)
+        rows = self._db.execute(f"SELECT * FROM jobs WHERE status IN ({marks}) ORDER BY created", statuses).fetchall()
         return [dict(r) for r in rows]
 
     def expire(self, ttl_s: float, now: float | None = None) -> int:
         """Delete finished jobs that ended more than ttl_s ago; returns how many."""
         cutoff = (now if now is not None else time.time()) - ttl_s
-        cur = self._db.execute(
-            "DELETE FROM jobs WHERE status IN ('succeeded', 'failed', 'cancelled') AND updated < ?", (cutoff,)
-        )
+        marks, statuses = _placeholders(TERMINAL)
+        cur = self._db.execute(f"DELETE FROM jobs WHERE status IN ({marks}) AND updated < ?", [*statuses, cutoff])
         return cur.rowcount
 
     def count(self, status: str | None = None) -> int:

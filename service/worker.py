@@ -1,6 +1,6 @@
 """Functions run inside the refinement worker processes (spawned; one job at a time per process).
 
-They only call the library: validate the scenario, run `planner.refiner.refine`, and return a
+They only call the library: validate the scenario, run `planner.refine`, and return a
 JSON-ready result with numpy arrays (pickled back to the service).
 """
 
@@ -24,6 +24,11 @@ THREAD_ENV = {
 }
 
 
+SOLVER_FIELDS = ("status", "iterations", "osqp_iterations", "solve_ms", "warm_started")  # the answer's solver section
+PR_SET_PDEATHSIG = 1  # prctl option: the signal this process gets when its parent dies
+WATCHDOG_PERIOD_S = 1.0  # without prctl, how often the worker checks that its parent is alive
+
+
 def _die_with_parent() -> None:
     """Never outlive the service (e.g. after it was SIGKILLed): Linux's parent-death signal, else a watchdog."""
     parent = os.getppid()
@@ -31,7 +36,7 @@ def _die_with_parent() -> None:
         import ctypes
 
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        if libc.prctl(1, signal.SIGKILL, 0, 0, 0) == 0:  # PR_SET_PDEATHSIG
+        if libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) == 0:
             if os.getppid() != parent:  # the parent died before prctl took effect
                 os._exit(1)
             return
@@ -40,7 +45,7 @@ def _die_with_parent() -> None:
 
     def watch() -> None:
         while True:
-            time.sleep(1.0)
+            time.sleep(WATCHDOG_PERIOD_S)
             if os.getppid() != parent:
                 os._exit(1)
 
@@ -61,7 +66,7 @@ def initialize(nice: int = 0) -> None:
     if nice > 0:
         with contextlib.suppress(OSError):
             os.nice(nice)
-    import planner.refine  # noqa: F401  (import cost paid at warm-up, not by the first job)
+    import planner  # noqa: F401  (import cost paid at warm-up, not by the first job)
 
 
 def serve(jobs: Any, answers: Any, nice: int = 0) -> None:
@@ -96,13 +101,12 @@ def refine_job(
     time_limit_s: float | None,
 ) -> dict[str, Any]:
     """Refine `scenario` from (states, controls), or from the refiner's cold start when states is None."""
-    from planner import RefinerSettings, refine
-    from planner.scenario import Scenario
+    from planner import RefinerSettings, Scenario, refine
 
     sc = Scenario.model_validate(scenario)  # limits were checked by the service
     res = refine(sc, states, controls, RefinerSettings(max_iterations=max_iterations, time_limit_s=time_limit_s))
     report = res.solver_report()
-    solver = {k: report[k] for k in ("status", "iterations", "osqp_iterations", "solve_ms", "warm_started")}
+    solver = {k: report[k] for k in SOLVER_FIELDS}
     solver["message"] = report.get("message", "")
     return {
         "states": res.states,

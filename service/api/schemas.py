@@ -1,42 +1,48 @@
-"""Request and response models of the v1 API, with OpenAPI examples.
+"""Request and response models of the v1 API, built from the library's types.
 
-Request bodies are validated with a context carrying the service's `Limits` and job timeout, so size
-limits apply inside the nested `Scenario` and errors keep their field paths. Response models document
-the answers; the handlers encode them directly (orjson) for speed.
+Requests embed `planner.Scenario` as-is. FastAPI validates typed bodies without a pydantic validation
+context, so every request model re-enters validation with the context made current for the request
+(`VALIDATION_CONTEXT`, set by the request guard from the settings): the service's `Limits` and job timeout
+then apply inside the nested scenario, and errors keep their field paths. Answers are documented here and
+encoded by the handlers directly (orjson) for speed; their metrics are `planner.Metrics` itself.
 """
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from contextvars import ContextVar
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
+from pydantic_core import InitErrorDetails, PydanticCustomError
 
-from planner.families import sample
-from planner.guess import interpolation
-from planner import RefinerSettings
-from planner.scenario import Scenario
+from planner import Metrics, RefinerSettings, Scenario, SolverStatus
+from service.api.examples import EXAMPLE_CONTROLS, EXAMPLE_SCENARIO, EXAMPLE_STATES
+from service.core.status import JobStatus
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
-PlanStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+Array3 = list[list[list[FiniteFloat]]]
 DEFAULT_MAX_ITERATIONS = RefinerSettings().max_iterations
-MAX_ITERATIONS_LIMIT = 1000
+MAX_ITERATIONS_LIMIT = 1000  # a bound on one request's worker time beyond the job timeout
 
-
-def _example_scenario(family: str = "di2d-1", seed: int = 0) -> dict[str, Any]:
-    data = sample(family, seed).model_dump(mode="json")
-    for obs in data.get("obstacles", []):
-        obs["center"] = [round(c, 3) for c in obs["center"]]
-    return data
-
-
-EXAMPLE_SCENARIO = _example_scenario()
-_EX_STATES, _EX_CONTROLS = interpolation(Scenario.model_validate(EXAMPLE_SCENARIO))
-EXAMPLE_STATES = [[[round(v, 4) for v in x] for x in agent] for agent in _EX_STATES.tolist()]
-EXAMPLE_CONTROLS = [[[round(v, 4) for v in u] for u in agent] for agent in _EX_CONTROLS.tolist()]
+VALIDATION_CONTEXT: ContextVar[dict[str, Any] | None] = ContextVar("planner_validation_context", default=None)
 
 
 class _Request(BaseModel):
     model_config = ConfigDict(extra="forbid")
+
+
+class _Body(_Request):
+    """A request body: validated with the service's context (see the module docstring). Nested models (the
+    scenario, the options) receive the context from it."""
+
+    @model_validator(mode="wrap")
+    @classmethod
+    def _with_service_context(cls, value: Any, handler: Any, info: ValidationInfo) -> Any:
+        context = VALIDATION_CONTEXT.get()
+        if info.context is None and context is not None:
+            return cls.model_validate(value, context=context)
+        return handler(value)
 
 
 class PlanOptions(_Request):
@@ -66,10 +72,17 @@ class PlanOptions(_Request):
         return v
 
 
-class PlanRequest(_Request):
-    """A scenario to plan for, and how to refine it."""
+class GuessRequest(_Body):
+    """A scenario; the answer is the network's trajectory alone."""
 
     scenario: Scenario
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"scenario": EXAMPLE_SCENARIO}]})
+
+
+class PlanRequest(GuessRequest):
+    """A scenario to plan for, and how to refine it."""
+
     options: PlanOptions = Field(default_factory=PlanOptions)
 
     model_config = ConfigDict(
@@ -78,14 +91,6 @@ class PlanRequest(_Request):
             "examples": [{"scenario": EXAMPLE_SCENARIO, "options": {"warm_start": True, "max_iterations": 40}}]
         },
     )
-
-
-class GuessRequest(_Request):
-    """A scenario; the answer is the network's trajectory alone."""
-
-    scenario: Scenario
-
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"scenario": EXAMPLE_SCENARIO}]})
 
 
 class SolveRequest(PlanRequest):
@@ -98,12 +103,11 @@ class SolveRequest(PlanRequest):
     )
 
 
-class EvaluateRequest(_Request):
+class EvaluateRequest(GuessRequest):
     """Any plan for a scenario: states (N, T+1, nx) and controls (N, T, nu)."""
 
-    scenario: Scenario
-    states: list[list[list[FiniteFloat]]] = Field(description="[agent][t = 0..T][position then velocity]")
-    controls: list[list[list[FiniteFloat]]] = Field(description="[agent][t = 0..T-1][axis]")
+    states: Array3 = Field(description="[agent][t = 0..T][position then velocity]")
+    controls: Array3 = Field(description="[agent][t = 0..T-1][axis]")
 
     model_config = ConfigDict(
         extra="forbid",
@@ -112,35 +116,39 @@ class EvaluateRequest(_Request):
         },
     )
 
+    @model_validator(mode="after")
+    def _shapes_fit_the_scenario(self) -> EvaluateRequest:
+        """Each array's shape against the scenario's; a failing array is named by its field path."""
+        s = self.scenario
+        wanted = {"states": ((s.n_agents, s.horizon + 1, s.nx), "[agent][t=0..T][state]"),
+                  "controls": ((s.n_agents, s.horizon, s.nu), "[agent][t=0..T-1][axis]")}
+        errors = []
+        for name, (shape, layout) in wanted.items():
+            value = getattr(self, name)
+            try:
+                got = np.asarray(value, dtype=float).shape
+            except ValueError:
+                msg = f"{name}: not a rectangular array (every agent and step needs the same length)"
+            else:
+                if got == shape:
+                    continue
+                msg = f"{name}: expected shape {shape} {layout}, got {got}"
+            errors.append(InitErrorDetails(type=PydanticCustomError("value_error", msg), loc=(name,), input=value))
+        if errors:
+            raise ValidationError.from_exception_data(type(self).__name__, errors)
+        return self
+
 
 # ---------- answers (documentation) ----------
 
 
-class ViolationsOut(BaseModel):
-    dynamics: float
-    control: float
-    boundary: float
-    collision: float
-    obstacle: float
-
-
-class MetricsOut(BaseModel):
-    """Fuel (sum |u| dt) and constraint violations, raw and relative; see planner.metrics."""
-
-    fuel: float
-    fuel_per_agent: list[float]
-    violations: ViolationsOut
-    relative_violations: ViolationsOut
-    feasible: bool
-    min_agent_distance: float | None
-    min_obstacle_distance: float | None
-
-
 class GuessOut(BaseModel):
+    """`planner.Guess` as JSON."""
+
     source: str = Field(description='"mlp" (the network) or "interpolation" (straight-line fallback)')
     states: list[list[list[float]]]
     controls: list[list[list[float]]]
-    metrics: MetricsOut
+    metrics: Metrics
     latency_ms: float = Field(description="time to compute the guess (features, network, controls)")
     family: str | None = Field(None, description="family of the model used (null on fallback)")
     model: str | None = Field(None, description="name of the model used (null on fallback)")
@@ -148,7 +156,9 @@ class GuessOut(BaseModel):
 
 
 class SolverOut(BaseModel):
-    status: Literal["converged", "max_iterations", "time_limit", "infeasible", "error"]
+    """The solver section of `planner.RefineResult.solver_report()`."""
+
+    status: SolverStatus
     iterations: int
     osqp_iterations: int
     solve_ms: float
@@ -159,7 +169,7 @@ class SolverOut(BaseModel):
 class RefinedOut(BaseModel):
     states: list[list[list[float]]]
     controls: list[list[list[float]]]
-    metrics: MetricsOut
+    metrics: Metrics
     solver: SolverOut
 
 
@@ -172,10 +182,10 @@ class TimingsOut(BaseModel):
 
 class PlanResource(BaseModel):
     id: str
-    status: PlanStatus
+    status: JobStatus
     created: str
     updated: str
-    scenario: dict[str, Any] = Field(description="the scenario with defaults resolved")
+    scenario: Scenario = Field(description="the scenario with defaults resolved")
     options: PlanOptions
     guess: GuessOut | None
     refined: RefinedOut | None = Field(description="null until the plan has succeeded")
@@ -194,7 +204,7 @@ class SolveAnswer(BaseModel):
 
 
 class EvaluateAnswer(BaseModel):
-    metrics: MetricsOut
+    metrics: Metrics
 
 
 class ErrorItem(BaseModel):

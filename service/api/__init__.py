@@ -1,0 +1,1 @@
+"""The HTTP layer: routes by resource (`routes/`), their dependencies, the request guard, error answers."""

@@ -1,0 +1,122 @@
+"""Plans: POST /v1/plans (202 with the guess), GET (long-poll), events (SSE), plot, DELETE (cancel)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from collections.abc import AsyncIterator
+from typing import Annotated
+
+import numpy as np
+from fastapi import Body, HTTPException, Query
+from fastapi.responses import Response, StreamingResponse
+
+from planner import Scenario
+from service import jsonio
+from service.api import examples, schemas
+from service.api.admission import admit
+from service.api.deps import PlanId, PlanRow, State, find_row
+from service.api.encoding import JSON, fragment, resource, sse
+from service.api.errors import BODY_ERRORS
+from service.api.guard import guarded_router
+from service.core.status import JobStatus
+from service.plot import render_png
+
+SSE_KEEPALIVE_S = 15.0  # below common proxy idle timeouts, so a long refinement keeps its stream open
+EXPIRED = "expired"
+
+router = guarded_router("/plans", tags=["plans"])
+
+Wait = Annotated[float | None, Query(ge=0, allow_inf_nan=False,
+                                     description="seconds to wait for the plan to end (capped at 30)")]
+
+
+@router.post(
+    "",
+    status_code=202,
+    summary="Plan a scenario: the guess now, the refined plan later",
+    response_model=schemas.PlanResource,
+    responses={202: {"description": "accepted; `Location` names the plan",
+                     "headers": {"Location": {"schema": {"type": "string"}}}},
+               429: {"model": schemas.ErrorAnswer, "description": "queue full; see Retry-After"}, **BODY_ERRORS},
+)
+async def create_plan(
+    svc: State,
+    req: Annotated[schemas.PlanRequest, Body(openapi_examples=examples.scenario_examples(
+        {"warm_start": True, "max_iterations": 40}))],
+) -> Response:
+    job, guess = admit(svc, req, persist=True)
+    row = svc.jobs.submit(job, jsonio.dumps(guess), jsonio.dumps(job.scenario))
+    return Response(resource(row), status_code=202, media_type=JSON, headers={"Location": f"/v1/plans/{job.id}"})
+
+
+@router.get("/{plan_id}", summary="A plan; optionally long-poll until it ends", response_model=schemas.PlanResource,
+            responses={404: {"model": schemas.ErrorAnswer}})
+async def get_plan(svc: State, plan_id: PlanId, wait: Wait = None) -> Response:
+    job = svc.jobs.live(plan_id)
+    if job is not None and wait:
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(job.done.wait(), min(wait, svc.settings.max_wait_s))
+    return Response(resource(find_row(svc, plan_id)), media_type=JSON)
+
+
+@router.get(
+    "/{plan_id}/events",
+    summary="Server-Sent Events: `guess`, then `refined` or `failed`, then the stream ends",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"text/event-stream": {}}}, 404: {"model": schemas.ErrorAnswer}},
+)
+async def plan_events(svc: State, plan_id: PlanId, first: PlanRow) -> StreamingResponse:
+    async def stream() -> AsyncIterator[bytes]:
+        yield sse("guess", first["guess"] or "null")
+        job = svc.jobs.live(plan_id)
+        while job is not None and not job.done.is_set():
+            try:
+                await asyncio.wait_for(job.done.wait(), SSE_KEEPALIVE_S)
+            except TimeoutError:
+                yield b": keep-alive\n\n"
+        row = svc.store.get(plan_id)
+        if row is not None and row["status"] == JobStatus.SUCCEEDED:
+            yield sse("refined", jsonio.dumps({"id": plan_id, "status": JobStatus.SUCCEEDED,
+                                               "refined": fragment(row["refined"]), "timings": fragment(row["timings"])}))
+        else:
+            status = row["status"] if row is not None else EXPIRED
+            error = row["error"] if row is not None else "the plan expired"
+            yield sse("failed", jsonio.dumps({"id": plan_id, "status": status, "error": error,
+                                              "timings": fragment(row["timings"]) if row else None}))
+
+    return StreamingResponse(stream(), media_type="text/event-stream",
+                             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+
+
+def _states(section: str | None) -> np.ndarray | None:
+    return np.asarray(jsonio.loads(section)["states"], dtype=float) if section else None
+
+
+@router.get(
+    "/{plan_id}/plot.png",
+    summary="PNG: guess dashed, refined solid, safety circles",
+    response_class=Response,
+    responses={200: {"content": {"image/png": {}}}, 404: {"model": schemas.ErrorAnswer}},
+)
+async def plan_plot(row: PlanRow) -> Response:
+    scenario = Scenario.model_validate(jsonio.loads(row["scenario"]))
+    png = await asyncio.to_thread(render_png, scenario, _states(row["refined"]), _states(row["guess"]))
+    return Response(png, media_type="image/png", headers={"Cache-Control": "no-cache"})
+
+
+@router.delete(
+    "/{plan_id}",
+    summary="Cancel a queued or running plan",
+    response_model=schemas.PlanResource,
+    responses={404: {"model": schemas.ErrorAnswer},
+               409: {"model": schemas.ErrorAnswer, "description": "the plan has already ended"}},
+)
+async def cancel_plan(svc: State, plan_id: PlanId) -> Response:
+    job = svc.jobs.live(plan_id)
+    if job is None:
+        row = find_row(svc, plan_id)
+        raise HTTPException(409, f"plan {plan_id} has already {row['status']}; only queued or running plans "
+                                 f"can be cancelled")
+    svc.jobs.cancel(job)
+    return Response(resource(find_row(svc, plan_id)), media_type=JSON)

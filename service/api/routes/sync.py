@@ -1,0 +1,78 @@
+"""Synchronous calls: POST /v1/guess (the network alone), /v1/solve (blocks for the refined plan),
+/v1/evaluate (metrics of any plan)."""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Annotated
+
+import numpy as np
+from fastapi import Body, HTTPException
+from fastapi.responses import Response
+
+from planner import evaluate
+from service import jsonio
+from service.api import examples, schemas
+from service.api.admission import admit, guess_for
+from service.api.deps import State
+from service.api.encoding import JSON, json_response
+from service.api.errors import BODY_ERRORS
+from service.api.guard import guarded_router
+from service.core.status import JobStatus
+from service.guess_adapter import guess_document
+from service.jobs import Failure
+
+DEADLINE_FACTOR = 2.0  # a blocking solve waits this multiple of its timeout for queueing and the worker ...
+DEADLINE_SLACK_S = 10.0  # ... and at least this much beyond it
+FAILURE_STATUS = {Failure.TIMEOUT: 504, Failure.WORKER: 503, Failure.SHUTDOWN: 503}  # else 500
+
+router = guarded_router(tags=["synchronous"])
+
+
+@router.post("/guess", summary="The network's trajectory alone", response_model=schemas.GuessAnswer,
+             responses=BODY_ERRORS)
+async def post_guess(
+    svc: State,
+    req: Annotated[schemas.GuessRequest, Body(openapi_examples=examples.scenario_examples())],
+) -> Response:
+    return Response(jsonio.dumps({"guess": guess_document(guess_for(svc, req.scenario))}), media_type=JSON)
+
+
+@router.post(
+    "/solve",
+    summary="Guess and refined plan in one blocking call (bounded by timeout_s)",
+    response_model=schemas.SolveAnswer,
+    responses={429: {"model": schemas.ErrorAnswer},
+               503: {"model": schemas.ErrorAnswer, "description": "the worker process died"},
+               504: {"model": schemas.ErrorAnswer, "description": "no result within the timeout"}, **BODY_ERRORS},
+)
+async def post_solve(
+    svc: State,
+    req: Annotated[schemas.SolveRequest, Body(openapi_examples=examples.scenario_examples(
+        {"max_iterations": 40, "timeout_s": 20}))],
+) -> Response:
+    job, guess = admit(svc, req, persist=False)
+    svc.jobs.submit(job, None, b"")
+    timeout = job.options["timeout_s"]
+    deadline = max(DEADLINE_FACTOR * timeout, timeout + DEADLINE_SLACK_S)
+    try:
+        await asyncio.wait_for(job.done.wait(), deadline)
+    except TimeoutError:
+        svc.jobs.cancel(job, "no result within the deadline")
+        raise HTTPException(504, f"no refined plan within {deadline:g} s (queued or running too long)") from None
+    except asyncio.CancelledError:  # the client went away
+        svc.jobs.cancel(job, "the client disconnected")
+        raise
+    if job.status != JobStatus.SUCCEEDED:
+        raise HTTPException(FAILURE_STATUS.get(job.failure, 500), job.error or job.status)
+    body = jsonio.dumps({"guess": guess, "refined": jsonio.fragment(job.refined), "timings": job.timings()})
+    return Response(body, media_type=JSON)
+
+
+@router.post("/evaluate", summary="Fuel and constraint violations of any plan", response_model=schemas.EvaluateAnswer,
+             responses=BODY_ERRORS)
+async def post_evaluate(
+    req: Annotated[schemas.EvaluateRequest, Body(openapi_examples=examples.evaluate_examples())],
+) -> Response:
+    metrics = evaluate(req.scenario, np.asarray(req.states, dtype=float), np.asarray(req.controls, dtype=float))
+    return json_response({"metrics": metrics.to_dict()})

@@ -1,0 +1,64 @@
+"""Service settings, read from environment variables with the prefix ``PLANNER_`` (pydantic-settings).
+
+Each default's reason is in its field's description.
+"""
+
+from __future__ import annotations
+
+import os
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from planner import Limits
+from planner.guess import DEFAULT_MODEL_DIR
+
+_DEFAULT_LIMITS = Limits()
+
+
+class Settings(BaseSettings):
+    """Every field is read from ``PLANNER_<NAME>`` (e.g. ``PLANNER_WORKERS=2``)."""
+
+    model_config = SettingsConfigDict(env_prefix="PLANNER_", extra="ignore")
+
+    host: str = Field("127.0.0.1", description="address uvicorn binds to; loopback unless deployed behind a proxy")
+    port: int = Field(8000, ge=0, le=65535, description="uvicorn's conventional port")
+    workers: int = Field(default_factory=lambda: os.cpu_count() or 1, ge=1, le=256,
+                         description="refinement worker processes; one per core, since each solve is single-threaded")
+    blas_threads: int = Field(1, ge=0, description="BLAS threads of the service process, which runs the guesses "
+                              "(small matrix products: one thread is fastest); 0 leaves the library default")
+    worker_nice: int = Field(10, ge=0, le=19, description="CPU niceness of the workers, so refinements never slow "
+                             "the instant answers of the event loop (0: same as the API)")
+    queue_size: int = Field(64, ge=1, description="most plans in flight (queued + running); more answer 429, "
+                            "so a burst is refused at once instead of waiting minutes")
+    store_path: str = Field("data/jobs.sqlite", description="SQLite file holding plan jobs and results")
+    result_ttl_s: float = Field(3600.0, gt=0, description="finished plans are deleted this long after they end: "
+                                "long enough for a client to fetch them, short enough to bound the store")
+    max_agents: int = Field(_DEFAULT_LIMITS.max_agents, ge=1, description="the library's scenario limit")
+    max_horizon: int = Field(_DEFAULT_LIMITS.max_horizon, ge=1, description="the library's scenario limit")
+    max_obstacles: int = Field(_DEFAULT_LIMITS.max_obstacles, ge=0, description="the library's scenario limit")
+    max_body_bytes: int = Field(1_000_000, ge=1024, description="larger request bodies answer 413; a scenario at "
+                                "every limit and its plan fit well within it")
+    model_dir: str = Field(str(DEFAULT_MODEL_DIR), description="folder with the trained guess models; the models "
+                           "shipped inside the package, wherever the service is started from")
+    api_key: SecretStr | None = Field(None, description="when set, every /v1 call needs it (X-API-Key or Bearer); "
+                                      "unset on a loopback development server")
+    job_timeout_s: float = Field(120.0, gt=0, description="default and largest per-plan refinement timeout: a "
+                                 "bound on any one plan's worker time")
+    max_wait_s: float = Field(30.0, ge=0, description="cap on GET /v1/plans/{id}?wait=, below common proxy "
+                              "idle timeouts")
+    log_level: str = Field("info", description="uvicorn's default")
+
+    @field_validator("api_key")
+    @classmethod
+    def _empty_key_is_none(cls, v: SecretStr | None) -> SecretStr | None:
+        return v if v is not None and v.get_secret_value() else None
+
+    @property
+    def limits(self) -> Limits:
+        return Limits(max_agents=self.max_agents, max_horizon=self.max_horizon, max_obstacles=self.max_obstacles)
+
+    @property
+    def validation_context(self) -> dict:
+        """The pydantic validation context of request bodies: the scenario limits and the job timeout."""
+        return {"limits": self.limits, "job_timeout_s": self.job_timeout_s}

@@ -1,0 +1,69 @@
+"""Discovery (models, sampled scenarios) and operations (health, readiness, Prometheus metrics)."""
+
+from __future__ import annotations
+
+import pytest
+
+from planner import FAMILIES, sample
+from planner.guess import model_infos
+from service.core.config import Settings
+from tests.cases import small
+
+pytestmark = pytest.mark.anyio
+
+
+async def test_sample_scenario_is_the_family_sampler_output(client):
+    r = await client.get("/v1/scenarios/sample", params={"family": "pro-10", "seed": 3})
+    assert r.status_code == 200
+    assert r.json() == sample("pro-10", 3).model_dump(mode="json")
+
+
+@pytest.mark.parametrize("family", sorted(FAMILIES))
+async def test_every_family_can_be_sampled(client, family):
+    r = await client.get("/v1/scenarios/sample", params={"family": family})
+    assert r.json() == sample(family, 0).model_dump(mode="json")
+
+
+@pytest.mark.parametrize("params,loc", [({"family": "nope"}, ["query", "family"]), ({"seed": -1}, ["query", "seed"]),
+                                        ({"seed": 2**32}, ["query", "seed"])])
+async def test_sample_scenario_with_a_bad_query_answers_422(client, params, loc):
+    r = await client.get("/v1/scenarios/sample", params=params)
+    assert r.status_code == 422
+    assert r.json()["detail"][0]["loc"] == loc
+
+
+async def test_models_lists_the_loaded_models_and_the_fallback(client):
+    doc = (await client.get("/v1/models")).json()
+    assert doc["source"] == "mlp" and doc["error"] is None
+    assert doc["model_dir"] == Settings().model_dir
+    names = {m["name"] for m in doc["models"]}
+    assert names == {m.name for m in model_infos(Settings().model_dir)} and "di2d-1" in names
+    assert all({"name", "family", "role", "path", "signature", "card"} <= set(m) for m in doc["models"])
+    assert doc["fallback"]["name"] == "interpolation"
+
+
+async def test_health_ready_and_metrics(client):
+    assert (await client.get("/healthz")).json() == {"status": "ok"}
+    await client.post("/v1/guess", json={"scenario": small()})
+    r = await client.get(f"/v1/plans/{'1' * 32}")
+    assert r.status_code == 404
+    plan = (await client.post("/v1/solve", json={"scenario": small()})).json()
+    assert plan["refined"]["metrics"]["feasible"] is True
+    ready = await client.get("/readyz")
+    assert ready.status_code == 200 and ready.json()["workers"]["alive"] >= 1
+    doc = ready.json()
+    assert doc["ready"] is True and doc["models"]["loaded"] is True and doc["models"]["count"] >= 1
+    assert doc["queue"]["capacity"] == 8 and len(doc["workers"]["slots"]) == doc["workers"]["total"] == 2
+    text = (await client.get("/metrics")).text
+    assert 'planner_http_requests_total{method="POST",route="/v1/guess",status="200"}' in text
+    assert 'route="/v1/plans/{plan_id}"' in text and "/v1/plans/1111" not in text  # templates, not raw paths
+    for name in ("planner_http_request_duration_seconds_bucket", "planner_guess_latency_seconds_bucket",
+                 'le="0.0005"', "planner_refine_latency_seconds", "planner_refine_iterations",
+                 "planner_queue_depth", 'planner_jobs_total{status="succeeded"}', "planner_queue_capacity 8.0",
+                 "planner_workers_alive 2.0"):
+        assert name in text, name
+
+
+async def test_unknown_routes_are_counted_as_unmatched(client):
+    assert (await client.get("/nowhere")).status_code == 404
+    assert 'route="unmatched"' in (await client.get("/metrics")).text
