@@ -215,10 +215,10 @@ async def refinement_throughput(host: str, port: int, family: str, count: int, i
 
 def breakdown(family: str, reps: int) -> dict:
     from service import jsonio
+    from service.api.schemas import GuessRequest
     from service.app import limit_blas_threads
-    from service.guess_adapter import load_models, make_guess
-    from service.schemas import GuessRequest
-    from service.settings import Settings
+    from service.core.config import Settings
+    from service.guess_adapter import guess_document, load_models, make_guess
 
     s = Settings()
     limit_blas_threads(s.blas_threads)  # as the server does
@@ -231,7 +231,7 @@ def breakdown(family: str, reps: int) -> dict:
         t0 = time.perf_counter()
         req = GuessRequest.model_validate_json(body, context=ctx)
         t1 = time.perf_counter()
-        g = make_guess(req.scenario, models)
+        g = guess_document(make_guess(req.scenario, models))
         t2 = time.perf_counter()
         out = jsonio.dumps({"guess": g})
         t3 = time.perf_counter()
@@ -241,7 +241,7 @@ def breakdown(family: str, reps: int) -> dict:
         times["encode"].append(t3 - t2)
         source = g["source"]
     # the extra work of POST /v1/plans: scenario document, store insert, resource encoding
-    from service.api import resource
+    from service.api.encoding import resource
     from service.store import JobStore
 
     plan_extra: list[float] = []
