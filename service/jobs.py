@@ -24,9 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from planner import Scenario
 from planner.guess import refine_start
 from service import jsonio, worker
+from service.core.config import admitted
 from service.core.status import REJECTED, TERMINAL, JobStatus
 from service.guess_adapter import guess_from_document
 from service.metrics import ServiceMetrics
@@ -102,7 +102,7 @@ def recovered_job(row: dict[str, Any]) -> Job:
     timings = jsonio.loads(row["timings"]) if row["timings"] else {}
     start = None
     if row["guess"]:
-        g = guess_from_document(Scenario.model_validate(scenario), jsonio.loads(row["guess"]))
+        g = guess_from_document(admitted(scenario), jsonio.loads(row["guess"]))
         start = refine_start(g, options.get("warm_start", True))
     return Job(id=row["id"], scenario=scenario, options=options, start=start,
                guess_ms=float(timings.get("guess_ms") or 0.0), created=row["created"])

@@ -101,9 +101,10 @@ def refine_job(
     time_limit_s: float | None,
 ) -> dict[str, Any]:
     """Refine `scenario` from (states, controls), or from the refiner's cold start when states is None."""
-    from planner import RefinerSettings, Scenario, refine
+    from planner import RefinerSettings, refine
+    from service.core.config import admitted
 
-    sc = Scenario.model_validate(scenario)  # limits were checked by the service
+    sc = admitted(scenario)
     res = refine(sc, states, controls, RefinerSettings(max_iterations=max_iterations, time_limit_s=time_limit_s))
     report = res.solver_report()
     solver = {k: report[k] for k in SOLVER_FIELDS}

@@ -10,10 +10,17 @@ import os
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from planner import Limits
+from planner import Limits, Scenario
 from planner.guess import DEFAULT_MODEL_DIR
 
 _DEFAULT_LIMITS = Limits()
+_NO_LIMIT = 2**31 - 1
+
+
+def admitted(scenario: dict) -> Scenario:
+    """A scenario the service has already admitted (checked against its own limits when it was posted, which
+    may exceed the library's defaults): validated again without size limits."""
+    return Scenario.model_validate(scenario, context={"limits": Limits(_NO_LIMIT, _NO_LIMIT, _NO_LIMIT)})
 
 
 class Settings(BaseSettings):
@@ -31,14 +38,16 @@ class Settings(BaseSettings):
                              "the instant answers of the event loop (0: same as the API)")
     queue_size: int = Field(64, ge=1, description="most plans in flight (queued + running); more answer 429, "
                             "so a burst is refused at once instead of waiting minutes")
-    store_path: str = Field("data/jobs.sqlite", description="SQLite file holding plan jobs and results")
+    store_path: str = Field("data/jobs.sqlite", description="SQLite file holding plan jobs and results; beside the "
+                            "service by default, a volume in the container")
     result_ttl_s: float = Field(3600.0, gt=0, description="finished plans are deleted this long after they end: "
                                 "long enough for a client to fetch them, short enough to bound the store")
-    max_agents: int = Field(_DEFAULT_LIMITS.max_agents, ge=1, description="the library's scenario limit")
-    max_horizon: int = Field(_DEFAULT_LIMITS.max_horizon, ge=1, description="the library's scenario limit")
-    max_obstacles: int = Field(_DEFAULT_LIMITS.max_obstacles, ge=0, description="the library's scenario limit")
-    max_body_bytes: int = Field(1_000_000, ge=1024, description="larger request bodies answer 413; a scenario at "
-                                "every limit and its plan fit well within it")
+    max_agents: int = Field(_DEFAULT_LIMITS.max_agents, ge=1, description="the library's scenario limit (422 beyond)")
+    max_horizon: int = Field(_DEFAULT_LIMITS.max_horizon, ge=1, description="the library's scenario limit (422 beyond)")
+    max_obstacles: int = Field(_DEFAULT_LIMITS.max_obstacles, ge=0,
+                               description="the library's scenario limit (422 beyond)")
+    max_body_bytes: int = Field(1_000_000, ge=1024, description="larger request bodies answer 413: a bound on "
+                                "the memory and parsing time one request can take")
     model_dir: str = Field(str(DEFAULT_MODEL_DIR), description="folder with the trained guess models; the models "
                            "shipped inside the package, wherever the service is started from")
     api_key: SecretStr | None = Field(None, description="when set, every /v1 call needs it (X-API-Key or Bearer); "
@@ -47,7 +56,7 @@ class Settings(BaseSettings):
                                  "bound on any one plan's worker time")
     max_wait_s: float = Field(30.0, ge=0, description="cap on GET /v1/plans/{id}?wait=, below common proxy "
                               "idle timeouts")
-    log_level: str = Field("info", description="uvicorn's default")
+    log_level: str = Field("info", description="uvicorn's default: startup, worker restarts and errors")
 
     @field_validator("api_key")
     @classmethod

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
+from planner import SolverStatus
 from service import jsonio
 from service.core.config import Settings
+from service.worker import refine_job
 from tests.cases import small
 from tests.service.conftest import Running, make_settings
+from tests.service.slow import slow
 
 pytestmark = pytest.mark.anyio
 
@@ -79,11 +83,16 @@ async def test_the_service_limits_apply_inside_the_scenario(tmp_path):
         assert (await c.post("/v1/guess", json={"scenario": {**small(), "horizon": 8}})).status_code == 200
 
 
-async def test_raised_limits_admit_larger_scenarios(tmp_path):
+async def test_raised_limits_admit_larger_scenarios_everywhere(tmp_path):
     big = {**small(), "horizon": 450}  # past the library's default limit of 400 steps
     async with Running(make_settings(tmp_path, max_horizon=500)) as c:
         r = await c.post("/v1/guess", json={"scenario": big})
         assert r.status_code == 200 and len(r.json()["guess"]["states"][0]) == 451
+        plan_id = (await c.post("/v1/plans", json={"scenario": {**slow(), "horizon": 450}})).json()["id"]
+        assert (await c.get(f"/v1/plans/{plan_id}/plot.png")).status_code == 200
+        await c.delete(f"/v1/plans/{plan_id}")
+    out = refine_job(big, None, None, 1, 0.5)  # what a worker runs: no second check against default limits
+    assert np.shape(out["states"]) == (1, 451, 4) and out["solver"]["status"] in set(SolverStatus)
 
 
 async def test_form_encoded_body_answers_415(client):

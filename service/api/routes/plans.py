@@ -11,7 +11,6 @@ import numpy as np
 from fastapi import Body, HTTPException, Query
 from fastapi.responses import Response, StreamingResponse
 
-from planner import Scenario
 from service import jsonio
 from service.api import examples, schemas
 from service.api.admission import admit
@@ -19,6 +18,7 @@ from service.api.deps import PlanId, PlanRow, State, find_row
 from service.api.encoding import JSON, fragment, resource, sse
 from service.api.errors import BODY_ERRORS
 from service.api.guard import guarded_router
+from service.core.config import admitted
 from service.core.status import JobStatus
 from service.plot import render_png
 
@@ -100,7 +100,7 @@ def _states(section: str | None) -> np.ndarray | None:
     responses={200: {"content": {"image/png": {}}}, 404: {"model": schemas.ErrorAnswer}},
 )
 async def plan_plot(row: PlanRow) -> Response:
-    scenario = Scenario.model_validate(jsonio.loads(row["scenario"]))
+    scenario = admitted(jsonio.loads(row["scenario"]))
     png = await asyncio.to_thread(render_png, scenario, _states(row["refined"]), _states(row["guess"]))
     return Response(png, media_type="image/png", headers={"Cache-Control": "no-cache"})
 
