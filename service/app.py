@@ -24,6 +24,7 @@ from service.pool import RefinePool
 from service.store import JobStore
 
 log = logging.getLogger("service")
+WARMUP_SEED = 0  # any scenario of a family pays its first-call costs
 
 DESCRIPTION = ("An instant trajectory from the network for a spacecraft-swarm scenario, and the plan refined by SCP "
                "on OSQP (warm-started from it) asynchronously. Every answer reports fuel, constraint violations and "
@@ -48,7 +49,7 @@ def _load_models(svc: ServiceState) -> None:
         svc.models = load_models(s.model_dir)
         svc.models_error = None
         for family in FAMILIES:
-            make_guess(sample(family, 0), svc.models)
+            make_guess(sample(family, WARMUP_SEED), svc.models)
     except Exception as exc:
         log.exception("could not load the guess models from %s", s.model_dir)
         svc.models, svc.models_error = None, f"could not load models from {s.model_dir}: {exc}"

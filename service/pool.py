@@ -2,9 +2,8 @@
 
 No threads in the service process: a job is pickled onto the slot's job pipe, and the event loop is woken
 by `loop.add_reader` when the answer pipe (read without blocking, frame by frame) or the process's exit
-sentinel becomes readable, so it only awaits, it never runs a solve. (A `ProcessPoolExecutor` was
-measured first: its manager and feeder threads took the GIL from the event loop for 0.8-2 ms per job
-on a loaded 2-core machine.)
+sentinel becomes readable, so it only awaits, it never runs a solve. (Not a `ProcessPoolExecutor`: its
+manager and feeder threads take the GIL from the event loop for every job.)
 
 One process per slot means a job can be stopped (cancel, timeout) by killing exactly its process, and a
 crashed process fails only its own job; the slot then starts a fresh process.
@@ -25,6 +24,12 @@ from typing import Any
 from service import worker
 
 log = logging.getLogger("service.pool")
+
+READ_CHUNK_BYTES = 1 << 20  # one os.read of the answer pipe: large answers arrive in few wake-ups
+START_TIMEOUT_S = 120.0  # a spawned worker imports numpy, scipy, OSQP and the library before it is ready
+RETRY_FIRST_S, RETRY_MAX_S = 0.5, 10.0  # backoff between failed worker starts, doubling
+JOIN_S = 1.0  # how long a discarded process may take to exit after SIGKILL
+EXIT_CODE_WAIT_S = 0.2  # how long to wait for a dead worker's exit code, for the failure message
 
 
 class WorkerDied(RuntimeError):
@@ -77,7 +82,7 @@ class _FrameReader:
         eof = False
         while True:
             try:
-                chunk = os.read(self._fd, 1 << 20)
+                chunk = os.read(self._fd, READ_CHUNK_BYTES)
             except BlockingIOError:
                 break
             if not chunk:
@@ -138,7 +143,7 @@ class WorkerSlot:
         return self._starting
 
     async def _start(self) -> None:
-        delay = 0.5
+        delay = RETRY_FIRST_S
         if self._started_once:
             self.restarts += 1
         while not self._closed:
@@ -153,7 +158,7 @@ class WorkerSlot:
                 job_r.close()
                 res_w.close()
                 self._proc, self._conn, self._answers = proc, job_w, _FrameReader(res_r)
-                kind, pid = await asyncio.wait_for(self._receive(), 120)
+                kind, pid = await asyncio.wait_for(self._receive(), START_TIMEOUT_S)
                 if kind != "ready":
                     raise RuntimeError(f"unexpected first message {kind!r}")
                 self.pid = pid
@@ -169,7 +174,7 @@ class WorkerSlot:
                 log.warning("worker %d: %s; retrying in %.1f s", self.index, self.last_error, delay)
                 self._discard()
                 await asyncio.sleep(delay)
-                delay = min(delay * 2, 10.0)
+                delay = min(delay * 2, RETRY_MAX_S)
 
     def _unwatch(self) -> None:
         loop = asyncio.get_running_loop()
@@ -191,7 +196,7 @@ class WorkerSlot:
             with contextlib.suppress(Exception):
                 if proc.is_alive():  # is_alive reaps a dead child, so a recycled pid is never killed
                     proc.kill()
-                proc.join(1)
+                proc.join(JOIN_S)
 
     def kill(self) -> None:
         """SIGKILL the slot's process (a no-op when it has none or it has ended)."""
@@ -263,7 +268,7 @@ class WorkerSlot:
         proc = self._proc
         code = None
         if proc is not None:
-            proc.join(0.2)
+            proc.join(EXIT_CODE_WAIT_S)
             code = proc.exitcode
         how = f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
         return WorkerDied(f"worker process {self.pid} died while refining ({how})")

@@ -22,11 +22,11 @@ from starlette.datastructures import Headers
 from starlette.types import Message
 
 from service.api.deps import API_KEY_SCHEMES
+from service.api.encoding import JSON
 from service.api.errors import UNAUTHORIZED_DOC
 from service.api.schemas import VALIDATION_CONTEXT
 
 V1_PREFIX = "/v1"
-JSON = "application/json"
 BEARER = "bearer "
 UNAUTHORIZED = "missing or invalid API key: send it as X-API-Key or Authorization: Bearer"
 
