@@ -2,6 +2,7 @@
 """Image size and start-up time to /readyz of one or more service images (podman), written to a results file.
 
     python docker/startup.py IMAGE [IMAGE ...] [--runs 5] [--port 8013] [--out bench/results/container.json]
+                             [--describe IMAGE=TEXT ...]
 
 Each run starts a fresh container (`podman run -d`), polls GET /readyz every 0.1 s until it answers 200, and
 removes the container. Runs interleave the images (A B A B ...), so a drift in the machine's load touches
@@ -70,6 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--port", type=int, default=8013)
     ap.add_argument("--timeout", type=float, default=120.0)
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "container.json"))
+    ap.add_argument("--describe", action="append", default=[], metavar="IMAGE=TEXT", help="what an image is")
     args = ap.parse_args(argv)
     os.environ.setdefault("CONTAINERS_CONF", str(HERE / "containers.conf"))
     load = os.getloadavg()[0]
@@ -77,11 +79,12 @@ def main(argv: list[str] | None = None) -> int:
     for _ in range(args.runs):
         for image in args.images:
             runs[image].append(round(time_to_ready(image, args.port, args.timeout), 2))
+    about = dict(d.split("=", 1) for d in args.describe)
     images = {}
     for image, secs in runs.items():
         size = int(_podman("image", "inspect", "--format", "{{.Size}}", image))
-        images[image] = {"size_bytes": size, "size_mb": round(size / MB, 1), "readyz_s": secs,
-                         "readyz_median_s": statistics.median(secs)}
+        images[image] = {"description": about.get(image, ""), "size_bytes": size, "size_mb": round(size / MB, 1),
+                         "readyz_s": secs, "readyz_median_s": statistics.median(secs)}
         print(f"{image}: {size / MB:.1f} MB, /readyz after {statistics.median(secs):.2f} s (median of {len(secs)})")
     result = {"machine": _machine(), "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
               "load_average_at_start": round(load, 2), "runs": args.runs,
