@@ -2,20 +2,21 @@
 
 The public API, in the order of a plan's life:
 
-    from planner import Scenario, sample, guess, refine, RefinerSettings, evaluate
+    from planner import Scenario, sample, guess, refine_start, refine, RefinerSettings, evaluate
 
     scenario = sample("di2d-10", seed=0)          # or Scenario.model_validate(json_dict)
     g = guess(scenario)                           # the network's instant plan (or the straight line)
-    result = refine(scenario, g.states, g.controls, RefinerSettings(time_limit_s=5.0))
+    start = refine_start(g) or (None, None)       # refine from a network's guess, else the cold start
+    result = refine(scenario, *start, RefinerSettings(time_limit_s=5.0))
     result.status, result.metrics.fuel, evaluate(scenario, result.states, result.controls).feasible
 
 Modules inside the package import from each other's modules, never from this one.
 """
 
 from planner.families import FAMILIES, sample
-from planner.guess import Guess, guess
+from planner.guesses import Guess, guess, refine_start
 from planner.metrics import Metrics, evaluate
-from planner.refine import IterationRecord, RefineResult, RefinerSettings, SolverStatus, refine
+from planner.refiner import IterationRecord, RefineResult, RefinerSettings, SolverStatus, refine
 from planner.scenario import Limits, Scenario, load_scenario
 
 __all__ = [
@@ -32,5 +33,6 @@ __all__ = [
     "guess",
     "load_scenario",
     "refine",
+    "refine_start",
     "sample",
 ]

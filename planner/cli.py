@@ -64,13 +64,13 @@ def _plan_dict(scenario, states, controls, solver: dict | None, extra: dict | No
 
 def cmd_solve(args: argparse.Namespace) -> None:
     from planner.plan import Plan
-    from planner.refine import RefinerSettings, refine
+    from planner.refiner import RefinerSettings, refine
 
     scenario = _scenario_from(_read_json(args.scenario))
     states = controls = None
     source = "interpolation"
     if args.init == "mlp":
-        from planner.guess import guess, refine_start
+        from planner.guesses import guess, refine_start
 
         g = guess(scenario, model_dir=args.models)
         source = g.source
@@ -113,7 +113,7 @@ def cmd_plot(args: argparse.Namespace) -> None:
 def cmd_demo(args: argparse.Namespace) -> None:
     """Solve one sampled scenario of each family from a cold start and print a summary table."""
     from planner.families import FAMILIES, sample
-    from planner.refine import refine
+    from planner.refiner import refine
 
     print(f"{'family':8} {'agents':>6} {'status':>10} {'feasible':>8} {'fuel':>10} {'SCP it':>6} {'OSQP it':>7} {'ms':>8}")
     for family in FAMILIES:

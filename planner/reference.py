@@ -17,7 +17,7 @@ import numpy as np
 from scipy.optimize import linprog
 
 from planner.dynamics import discrete
-from planner.guess import interpolation
+from planner.guesses import interpolation
 from planner.metrics import evaluate, pair_distances
 from planner.scenario import Scenario
 

@@ -1,6 +1,6 @@
 """The service's side of the library's initial guess: load the models once, guess, and encode the guess.
 
-`planner.guess` does the work (model choice, numpy inference, its own straight-line fallback for
+`planner.guesses` does the work (model choice, numpy inference, its own straight-line fallback for
 scenarios no model covers). The only case handled here is a model folder that failed to load at startup:
 the service is then not ready, and guesses are the straight line.
 """
@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from planner import Guess, Scenario, evaluate, guess
-from planner.guess import interpolation, model_infos
+from planner.guesses import interpolation, model_infos
 
 MLP = "mlp"  # Guess.source of a network's guess
 INTERPOLATION = "interpolation"  # Guess.source of the straight-line fallback
@@ -25,7 +25,7 @@ INTERPOLATION_CARD = {
     "name": INTERPOLATION,
     "family": "all",
     "role": "fallback",
-    "description": "straight line from start to goal, least-squares controls (planner.guess.interpolation); "
+    "description": "straight line from start to goal, least-squares controls (planner.guesses.interpolation); "
     "used for scenarios that no loaded model covers",
 }
 

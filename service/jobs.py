@@ -1,7 +1,7 @@
 """Plan jobs: admission to the bounded queue, dispatch to the worker slots, cancel, timeout, restart recovery.
 
 A job is written to the store as ``queued`` before the 202 answer leaves, so an accepted plan is never
-lost: on startup, jobs left ``queued`` are run again (from the start `planner.guess.refine_start` picks for
+lost: on startup, jobs left ``queued`` are run again (from the start `planner.guesses.refine_start` picks for
 their stored guess, as for a new plan) and jobs left ``running`` (the service died under them) are marked
 ``failed`` with the reason. On a graceful shutdown running jobs go back to ``queued``.
 
@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from planner.guess import refine_start
+from planner import refine_start
 from service import jsonio, worker
 from service.core.config import admitted
 from service.core.status import REJECTED, TERMINAL, JobStatus

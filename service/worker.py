@@ -1,6 +1,6 @@
 """Functions run inside the refinement worker processes (spawned; one job at a time per process).
 
-They only call the library: validate the scenario, run `planner.refine`, and return a
+They only call the library: validate the scenario, run `planner.refiner`, and return a
 JSON-ready result with numpy arrays (pickled back to the service).
 """
 

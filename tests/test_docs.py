@@ -109,7 +109,7 @@ def test_readme_links_every_docs_page():
 @pytest.mark.parametrize("line", [
     "Tried in the second session for di2d-10",
     "regenerated on 2026-12-15 at 15:36",
-    "That tree includes the uncommitted `planner/guess.py` change",
+    "That tree includes the uncommitted `planner/guesses.py` change",
     "pro-10 611 ms (was 771 ms)",
     "the option is in commit 2a349dc",
     "The same pro-10 benchmark of the morning's code gave 1.17 s, in the earlier run",

@@ -10,7 +10,7 @@ import json
 import time
 from pathlib import Path
 
-from planner.guess import DEFAULT_MODEL_DIR
+from planner.guesses import DEFAULT_MODEL_DIR
 from planner.learning import datagen
 from planner.learning.evaluation import evaluate_split
 from planner.learning.features import feature_layout

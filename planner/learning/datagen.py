@@ -58,10 +58,8 @@ def git_commit() -> str:
 
 
 def refiner_sources() -> list[Path]:
-    """The refiner's source files: planner/refiner.py and the planner/refine package, whichever exist."""
-    package = Path(__file__).resolve().parents[1]
-    single = package / "refiner.py"
-    return ([single] if single.exists() else []) + sorted((package / "refine").glob("**/*.py"))
+    """The refiner's source files (the planner/refiner package), in a fixed order."""
+    return sorted((Path(__file__).resolve().parents[1] / "refiner").glob("**/*.py"))
 
 
 def refiner_hash() -> str:
@@ -95,7 +93,7 @@ def solve_one(family: str, seed: int) -> dict:
     n, t, nx, nu = scenario.n_agents, scenario.horizon, scenario.nx, scenario.nu
     rec = {"seed": seed, "features": features(scenario)}
     try:
-        from planner.refine import refine
+        from planner.refiner import refine
 
         res = refine(scenario)
         rel = res.metrics.relative_violations

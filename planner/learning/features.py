@@ -120,7 +120,7 @@ def baseline_maps(sig: dict, kind: str = "min_energy") -> tuple[np.ndarray, np.n
     """(Phi0, PhiT), each (T+1, nx, nx), with baseline states x(t) = Phi0[t] x0 + PhiT[t] xT.
 
     kind "min_energy": the dynamics-consistent minimum-energy (least-squares control) transfer, which
-    meets both boundary states exactly; "interpolation": the straight line of `planner.guess.interpolation`.
+    meets both boundary states exactly; "interpolation": the straight line of `planner.guesses.interpolation`.
     """
     return _baseline_cached(sig["dynamics"], sig["dim"], sig["mean_motion"], float(sig["dt"]), sig["horizon"], kind)
 

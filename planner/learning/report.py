@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from planner.guess import DEFAULT_MODEL_DIR
+from planner.guesses import DEFAULT_MODEL_DIR
 from planner.learning.datagen import git_commit, refiner_hash
 from planner.learning.features import signature
 from planner.learning.report_figures import fig_fuel_sizes, fig_paths_2d, fig_paths_3d, fig_sweep
@@ -119,7 +119,7 @@ def _header(doc: Doc) -> None:
       "the predicted states; for ours (dynamics layer) the predicted controls, whose rollout are the predicted "
       "states exactly. p: Welch two-sample t-test, network fuel vs ground-truth fuel.")
     w("- **Inference time**: `model.predict` in numpy, median; one sample with BLAS limited to one thread (as "
-      "`planner.guess.guess` runs it), a batch of 2000 with the default BLAS threads.")
+      "`planner.guesses.guess` runs it), a batch of 2000 with the default BLAS threads.")
     w("- **Violations** of the network plan: relative, as in `planner.metrics` (dynamics residual / state scale, "
       "control excess / u_max, collision and obstacle shortfall / required distance). *Feasible* = all <= 1e-6.")
     w("- **Ground truth**: the refiner from a cold start. Instances whose final plan violates any constraint by "
@@ -393,7 +393,7 @@ def build(out: str | Path = REPORT_PATH, model_dir: str | Path = DEFAULT_MODEL_D
     import matplotlib
 
     matplotlib.use("Agg")
-    from planner.guess import load_models
+    from planner.guesses import load_models
 
     out = Path(out)
     fig_dir = out.parent / "figures"

@@ -47,8 +47,8 @@ def gt_hashes(family: str, models) -> list[str]:
 
 
 def _inference_times(model, feats: np.ndarray) -> tuple[float, float]:
-    """Median seconds of one sample (BLAS on one thread, as `planner.guess.guess` runs it) and of a batch."""
-    from planner.guess import single_thread
+    """Median seconds of one sample (BLAS on one thread, as `planner.guesses.guess` runs it) and of a batch."""
+    from planner.guesses import single_thread
 
     one = feats[:1]
     with single_thread():
@@ -113,8 +113,8 @@ def hybrid_eval(model, scenarios: list[Scenario], gt_fuel: np.ndarray, recorded:
     """Refine from the network guess vs from the cold start. recorded: take the cold-start side from the
     test split's datagen records (same refiner run, same instances) instead of solving again. oracle: also
     refine from the ground-truth plan itself (the best any guess could do)."""
-    from planner.guess import guess
-    from planner.refine import refine
+    from planner.guesses import guess
+    from planner.refiner import refine
 
     rows = {"cold": [], "warm": [], "oracle": []}
     for j, sc in enumerate(scenarios):

@@ -6,8 +6,7 @@ from typing import Any
 
 from fastapi import HTTPException
 
-from planner import Guess, Scenario
-from planner.guess import refine_start
+from planner import Guess, Scenario, refine_start
 from service.api.errors import unprocessable
 from service.api.schemas import PlanRequest
 from service.core.state import ServiceState

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from planner import FAMILIES, Scenario, sample
-from planner.guess import interpolation
+from planner.guesses import interpolation
 
 EXAMPLE_SEED = 0
 EXAMPLE_DIGITS = 3  # rounded obstacle centers and plan values keep the examples readable

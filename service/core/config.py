@@ -11,7 +11,7 @@ from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from planner import Limits, Scenario
-from planner.guess import DEFAULT_MODEL_DIR
+from planner.guesses import DEFAULT_MODEL_DIR
 
 _DEFAULT_LIMITS = Limits()
 _NO_LIMIT = 2**31 - 1

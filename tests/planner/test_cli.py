@@ -9,7 +9,7 @@ import pytest
 
 from planner import evaluate, load_scenario, sample
 from planner.cli import main
-from planner.guess import guess, interpolation
+from planner.guesses import guess, interpolation
 
 
 def _solve(tmp_path, capsys, scenario: dict, *args: str) -> dict:

@@ -7,7 +7,7 @@ import pytest
 from pydantic import ValidationError
 
 from planner import evaluate, guess
-from planner.guess import min_energy
+from planner.guesses import min_energy
 from planner.plan import Plan
 
 

@@ -8,7 +8,7 @@ import pytest
 from matplotlib.image import imread
 
 from planner import guess, sample
-from planner.guess import interpolation, min_energy
+from planner.guesses import interpolation, min_energy
 from planner.plotting import plot_plan, save_plan_png
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

@@ -10,7 +10,7 @@ from scipy.optimize import linprog
 
 from planner import evaluate, load_scenario, sample
 from planner.dynamics import discrete
-from planner.guess import interpolation
+from planner.guesses import interpolation
 from planner.reference import close_pairs, cvxpy_scp, cvxpy_subproblem, lp_optimum
 from tests.cases import at_rest, exact_rollout
 

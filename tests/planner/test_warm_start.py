@@ -1,11 +1,11 @@
-"""The one warm-start policy (`planner.guess.refine_start`): refine from a network's guess, else cold."""
+"""The one warm-start policy (`planner.guesses.refine_start`): refine from a network's guess, else cold."""
 
 import dataclasses
 
 import numpy as np
 
 from planner import guess, refine, sample
-from planner.guess import refine_start
+from planner.guesses import refine_start
 
 
 def test_a_networks_guess_is_the_start_when_warm_start_is_asked_for():

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from planner import FAMILIES, sample
-from planner.guess import model_infos
+from planner.guesses import model_infos
 from service.core.config import Settings
 from tests.cases import small
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from planner import load_scenario
-from planner.guess import interpolation
+from planner.guesses import interpolation
 from service import jsonio
 from service.core.status import JobStatus
 from service.pool import RefinePool, WorkerError

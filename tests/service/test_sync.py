@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from planner import SolverStatus, evaluate, load_scenario, sample
-from planner.guess import interpolation
+from planner.guesses import interpolation
 from service.core.config import Settings
 from service.guess_adapter import guess_document, load_models, make_guess
 from tests.cases import small

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from planner.guess import DEFAULT_MODEL_DIR, load_models
+from planner.guesses import DEFAULT_MODEL_DIR, load_models
 from planner.learning.splits import load_test_split
 
 SHIPPED_FAMILIES = ("di2d-1", "di2d-10", "pro-1", "pro-10")

@@ -5,7 +5,7 @@ import pytest
 
 from planner.dynamics import discrete
 from planner.families import sample
-from planner.guess import interpolation, min_energy
+from planner.guesses import interpolation, min_energy
 from planner.learning.features import (
     baseline_maps,
     baseline_states,

@@ -7,7 +7,7 @@ import pytest
 from safetensors.numpy import load_file, save_file
 
 from planner.families import sample
-from planner.guess import DEFAULT_MODEL_DIR
+from planner.guesses import DEFAULT_MODEL_DIR
 from planner.learning.features import baseline_maps, baseline_states, control_maps, features, signature
 from planner.learning.model import CARD, WEIGHTS, LoadedModel, load
 from planner.metrics import evaluate

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from planner.guess import DEFAULT_MODEL_DIR, min_energy
+from planner.guesses import DEFAULT_MODEL_DIR, min_energy
 from planner.learning.features import signature
 from planner.learning.model import load
 from planner.learning.report import _target_rows

@@ -11,7 +11,7 @@ import pytest
 
 from planner import refine
 from planner.families import sample
-from planner.guess import DEFAULT_MODEL_DIR, controls_from_states, guess, interpolation, load_models
+from planner.guesses import DEFAULT_MODEL_DIR, controls_from_states, guess, interpolation, load_models
 from planner.learning.card import annotate
 from planner.learning.evaluation import evaluate_split
 from planner.learning.features import signature

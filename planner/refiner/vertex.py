@@ -21,8 +21,8 @@ import numpy as np
 
 from planner.dynamics import HorizonMaps, horizon_maps
 from planner.metrics import obstacle_distances, pair_distances, state_scale
-from planner.refine.finish import rollout
-from planner.refine.settings import RefinerSettings, VertexSettings
+from planner.refiner.finish import rollout
+from planner.refiner.settings import RefinerSettings, VertexSettings
 from planner.scenario import Scenario
 
 SUBSET_CACHE = 128  # (k, r) index arrays of subsets kept: few distinct sizes occur

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner.refine.result import IterationRecord, SolverStatus
-from planner.refine.state import RunState
+from planner.refiner.result import IterationRecord, SolverStatus
+from planner.refiner.state import RunState
 
 STUCK_SHARE = 0.1  # a step below this share of step_tol counts as not moving
 FUEL_FLOOR = 1e-12  # the relative fuel change is taken against at least this fuel

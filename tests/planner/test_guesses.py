@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from planner import Guess, evaluate, guess, load_scenario, sample
-from planner.guess import controls_from_states, interpolation, load_models, min_energy, model_infos, single_thread
+from planner.guesses import controls_from_states, interpolation, load_models, min_energy, model_infos, single_thread
 from tests.cases import exact_rollout, lstsq_controls
 
 DEFAULT_MODELS = {"di2d-1": "di2d-1", "di2d-10": "di2d-10-100k", "pro-1": "pro-1", "pro-10": "pro-10-joint"}

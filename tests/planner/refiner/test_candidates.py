@@ -3,12 +3,12 @@
 import numpy as np
 
 from planner import evaluate
-from planner.guess import min_energy
+from planner.guesses import min_energy
 from planner.reference import lp_optimum
-from planner.refine import Candidate, rollout
-from planner.refine.final import best_candidate
-from planner.refine.finish import finished_candidate
-from tests.planner.refine.scenarios import rest_to_rest
+from planner.refiner import Candidate, rollout
+from planner.refiner.final import best_candidate
+from planner.refiner.finish import finished_candidate
+from tests.planner.refiner.scenarios import rest_to_rest
 
 
 def grazer(overlap):

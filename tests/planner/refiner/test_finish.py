@@ -5,11 +5,11 @@ import pytest
 
 from planner import evaluate, load_scenario, refine, sample
 from planner.dynamics import discrete, horizon_maps
-from planner.guess import min_energy
+from planner.guesses import min_energy
 from planner.reference import lp_optimum
-from planner.refine import finish, repair, rollout
+from planner.refiner import finish, repair, rollout
 from tests.cases import cw_transition
-from tests.planner.refine.scenarios import rest_to_rest
+from tests.planner.refiner.scenarios import rest_to_rest
 
 CW_N = 0.001131  # mean motion of a low circular orbit (rad/s)
 

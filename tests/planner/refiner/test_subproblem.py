@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from planner import refine, sample
-from planner.guess import interpolation
+from planner.guesses import interpolation
 from planner.reference import cvxpy_subproblem, lp_optimum
-from planner.refine import FinalSettings, RefinerSettings, solve_subproblem
+from planner.refiner import FinalSettings, RefinerSettings, solve_subproblem
 
 NO_PROX = RefinerSettings(final=FinalSettings(prox=0.0, prox_control=0.0))  # the fuel LP itself
 

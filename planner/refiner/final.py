@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner.refine.result import Candidate, IterationRecord
-from planner.refine.state import RunState
+from planner.refiner.result import Candidate, IterationRecord
+from planner.refiner.state import RunState
 
 POLISH_BELOW = 1e-3  # polish only solves tighter than this: a loose first convex solve only shows the support
 WIDE_MARGIN = 10  # the last repair solve's margin, in collision margins: room for ADMM's residuals

@@ -32,10 +32,10 @@ Every returned feasible plan has all relative violations <= 1e-6 (dynamics and b
 collision to the required distance, control to u_max).
 """
 
-from planner.refine.finish import finish, repair, rollout
-from planner.refine.result import Candidate, IterationRecord, RefineResult, SolverStatus
-from planner.refine.run import Subproblem, refine, solve_subproblem
-from planner.refine.settings import (
+from planner.refiner.finish import finish, repair, rollout
+from planner.refiner.result import Candidate, IterationRecord, RefineResult, SolverStatus
+from planner.refiner.run import Subproblem, refine, solve_subproblem
+from planner.refiner.settings import (
     FinalSettings,
     LoopSettings,
     OsqpSettings,
@@ -44,7 +44,7 @@ from planner.refine.settings import (
     StartSettings,
     VertexSettings,
 )
-from planner.refine.vertex import VertexPlan, primer_optimal, vertex
+from planner.refiner.vertex import VertexPlan, primer_optimal, vertex
 
 __all__ = [
     "Candidate",

@@ -16,13 +16,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from planner.guess import controls_from_states, interpolation, min_energy
-from planner.refine.finish import rollout
-from planner.refine.pattern import Pattern
-from planner.refine.problem import Problem
-from planner.refine.result import Candidate, IterationRecord, RefineResult
-from planner.refine.settings import RefinerSettings
-from planner.refine.state import RunState
+from planner.guesses import controls_from_states, interpolation, min_energy
+from planner.refiner.finish import rollout
+from planner.refiner.pattern import Pattern
+from planner.refiner.problem import Problem
+from planner.refiner.result import Candidate, IterationRecord, RefineResult
+from planner.refiner.settings import RefinerSettings
+from planner.refiner.state import RunState
 from planner.scenario import Scenario
 
 COARSE_SHARE = 0.5  # of the time limit, for the coarse stage of a cold start: the fine solve needs the rest

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from planner import Scenario, SolverStatus, evaluate, load_scenario, refine, sample
-from planner.guess import interpolation
+from planner.guesses import interpolation
 from planner.reference import cvxpy_subproblem
 
 

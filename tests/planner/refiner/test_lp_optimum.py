@@ -5,7 +5,7 @@ import pytest
 
 from planner import SolverStatus, refine, sample
 from planner.reference import lp_optimum
-from planner.refine import rollout
+from planner.refiner import rollout
 
 
 @pytest.mark.parametrize("goal", [[1, 1, 0, 0], [0.7, 1.2, 0.05, 0], [-0.4, 0.3, 0, 0.02]])

@@ -1,6 +1,6 @@
 """The refiner's settings: one frozen group per part of the method, each default with its reason.
 
-All tolerances are in the refiner's non-dimensional units (`planner.refine.scaling`), so one set of settings
+All tolerances are in the refiner's non-dimensional units (`planner.refiner.scaling`), so one set of settings
 serves unit-square and tens-of-metres scenarios alike.
 """
 
@@ -67,7 +67,7 @@ class PatternSettings:
 
 @dataclass(frozen=True)
 class VertexSettings:
-    """The vertex search of finishing (`planner.refine.vertex`)."""
+    """The vertex search of finishing (`planner.refiner.vertex`)."""
 
     tol: float = 1e-6  # controls within this (relative to u_max) of 0 or the bound are at it
     support: int = 8  # vertices on subsets of this many largest other controls are tried: small, as subsets grow fast

@@ -5,7 +5,7 @@ import dataclasses
 import pytest
 
 from planner import RefinerSettings, SolverStatus, refine, sample
-from planner.refine import (
+from planner.refiner import (
     FinalSettings,
     LoopSettings,
     OsqpSettings,

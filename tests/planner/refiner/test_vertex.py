@@ -5,12 +5,12 @@ import pytest
 
 from planner import Scenario, evaluate, refine, sample
 from planner.dynamics import horizon_maps
-from planner.guess import interpolation, min_energy
+from planner.guesses import interpolation, min_energy
 from planner.metrics import state_scale
 from planner.reference import cvxpy_subproblem, lp_optimum
-from planner.refine import RefinerSettings, VertexSettings, primer_optimal, rollout, vertex
-from planner.refine.vertex import best_subset, primer
-from tests.planner.refine.scenarios import rest_to_rest
+from planner.refiner import RefinerSettings, VertexSettings, primer_optimal, rollout, vertex
+from planner.refiner.vertex import best_subset, primer
+from tests.planner.refiner.scenarios import rest_to_rest
 
 
 def scaled_terminal_map(s):

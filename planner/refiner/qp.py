@@ -17,9 +17,9 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from planner.refine.layout import core_csc, csc_layout
-from planner.refine.pattern import Pattern, normals
-from planner.refine.problem import Problem
+from planner.refiner.layout import core_csc, csc_layout
+from planner.refiner.pattern import Pattern, normals
+from planner.refiner.problem import Problem
 
 
 class QP:

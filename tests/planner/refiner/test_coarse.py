@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from planner import RefinerSettings, Scenario, SolverStatus, refine, sample
-from planner.guess import guess, min_energy
-from planner.refine import StartSettings, rollout
+from planner.guesses import guess, min_energy
+from planner.refiner import StartSettings, rollout
 
 TEST_DATA = Path(__file__).resolve().parents[2] / "data"  # the committed test splits
 

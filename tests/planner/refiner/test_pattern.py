@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 
 from planner import sample
-from planner.guess import interpolation
+from planner.guesses import interpolation
 from planner.reference import close_pairs as reference_close_pairs
-from planner.refine.pattern import Pattern, close_pairs, grown_pattern, initial_pattern, normals, perpendicular
-from planner.refine.problem import Problem
-from tests.planner.refine.scenarios import rest_to_rest
+from planner.refiner.pattern import Pattern, close_pairs, grown_pattern, initial_pattern, normals, perpendicular
+from planner.refiner.problem import Problem
+from tests.planner.refiner.scenarios import rest_to_rest
 
 
 @pytest.mark.parametrize("family,seed", [("di2d-10", 0), ("di2d-1", 0), ("pro-10", 2)])

@@ -13,7 +13,7 @@ import numpy as np
 
 from planner.dynamics import HorizonMaps, horizon_maps
 from planner.metrics import state_scale
-from planner.refine.result import Candidate
+from planner.refiner.result import Candidate
 from planner.scenario import Scenario
 
 FINISH_ROUNDS = 3  # terminal corrections at most: clipping after a correction can move x(T) again

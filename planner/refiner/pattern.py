@@ -14,7 +14,7 @@ from functools import cached_property
 
 import numpy as np
 
-from planner.refine.problem import Problem
+from planner.refiner.problem import Problem
 
 GROW_TRIGGER = 0.5  # a pair outside the pattern forces a new setup within this share of the candidate buffer
 TINY = 1e-300  # guards divisions by a norm that may be zero

@@ -7,12 +7,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from planner.refine.finish import finished_candidate
-from planner.refine.pattern import grown_pattern
-from planner.refine.problem import Problem
-from planner.refine.qp import QP
-from planner.refine.result import Candidate, IterationRecord
-from planner.refine.vertex import VertexPlan
+from planner.refiner.finish import finished_candidate
+from planner.refiner.pattern import grown_pattern
+from planner.refiner.problem import Problem
+from planner.refiner.qp import QP
+from planner.refiner.result import Candidate, IterationRecord
+from planner.refiner.vertex import VertexPlan
 
 
 @dataclass

@@ -7,14 +7,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner.refine.final import best_candidate, final_phase
-from planner.refine.loop import scp_loop
-from planner.refine.pattern import initial_pattern
-from planner.refine.problem import Problem
-from planner.refine.result import Candidate, RefineResult, SolverStatus
-from planner.refine.settings import RefinerSettings
-from planner.refine.start import check_start, first_iterate, initial_plan
-from planner.refine.state import RunState
+from planner.refiner.final import best_candidate, final_phase
+from planner.refiner.loop import scp_loop
+from planner.refiner.pattern import initial_pattern
+from planner.refiner.problem import Problem
+from planner.refiner.result import Candidate, RefineResult, SolverStatus
+from planner.refiner.settings import RefinerSettings
+from planner.refiner.start import check_start, first_iterate, initial_plan
+from planner.refiner.state import RunState
 from planner.scenario import Scenario
 
 # `solve_subproblem` tightens OSQP's tolerance beyond eps_exact until polishing succeeds, within these steps ...

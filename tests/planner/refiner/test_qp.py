@@ -6,11 +6,11 @@ import pytest
 import scipy.sparse as sp
 
 from planner import sample
-from planner.guess import interpolation, min_energy
-from planner.refine.layout import core_csc, core_pattern
-from planner.refine.pattern import initial_pattern
-from planner.refine.problem import Problem
-from planner.refine.qp import QP
+from planner.guesses import interpolation, min_energy
+from planner.refiner.layout import core_csc, core_pattern
+from planner.refiner.pattern import initial_pattern
+from planner.refiner.problem import Problem
+from planner.refiner.qp import QP
 
 
 @pytest.mark.parametrize("family", ["di2d-10", "pro-1"])

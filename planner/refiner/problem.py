@@ -2,7 +2,7 @@
 
 Discretization, scaling, the horizon maps, the required distances in scaled units, the QP's rows that never
 change, and the vertex search; plus the conversions between plans and the QP's decision vector z
-(`planner.refine.layout`).
+(`planner.refiner.layout`).
 """
 
 from __future__ import annotations
@@ -12,10 +12,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner.dynamics import HorizonMaps, discrete, horizon_maps
-from planner.refine.layout import CoreData, Layout, core_data
-from planner.refine.scaling import Scaling
-from planner.refine.settings import RefinerSettings
-from planner.refine.vertex import VertexSearch
+from planner.refiner.layout import CoreData, Layout, core_data
+from planner.refiner.scaling import Scaling
+from planner.refiner.settings import RefinerSettings
+from planner.refiner.vertex import VertexSearch
 from planner.scenario import Scenario
 
 
