@@ -6,7 +6,7 @@ SCP iterations, OSQP iterations, setups, fuel, largest relative violation and a 
 few scenarios outside the four families (3-D double integrator, obstacles, several agents).
 
     python bench/equivalence.py record OUT.json [--n 20]
-    python bench/equivalence.py compare BEFORE.json AFTER.json [--rtol 1e-9]
+    python bench/equivalence.py compare BEFORE.json AFTER.json [--rtol 1e-9] [--out SUMMARY.json]
 """
 
 from __future__ import annotations
@@ -14,12 +14,21 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
+import platform
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 
 from planner import guess, load_scenario, refine, sample
+from planner.sysinfo import cpu_model
+
+
+def machine() -> str:
+    return f"{cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
 
 FAMILIES = ("di2d-1", "di2d-10", "pro-1", "pro-10")
 SEED0 = 10_000
@@ -73,7 +82,7 @@ def record(out: Path, n: int) -> None:
     out.write_text(json.dumps(rows, indent=1))
 
 
-def compare(before: Path, after: Path, rtol: float) -> int:
+def compare(before: Path, after: Path, rtol: float, out: Path | None = None) -> int:
     a, b = json.loads(before.read_text()), json.loads(after.read_text())
     bad = 0
     if set(a) != set(b):
@@ -91,6 +100,10 @@ def compare(before: Path, after: Path, rtol: float) -> int:
             bad += 1
         same_digest += x["digest"] == y["digest"]
     print(f"{len(a)} records; {bad} differences; identical plans (bit for bit): {same_digest}")
+    if out is not None:
+        out.write_text(json.dumps({"before": str(before), "after": str(after), "records": len(a), "differences": bad,
+                                   "identical_plans": same_digest, "fuel_rtol": rtol, "machine": machine(),
+                                   "date": time.strftime("%Y-%m-%d")}, indent=1))
     return 1 if bad else 0
 
 
@@ -104,11 +117,12 @@ def main() -> None:
     c.add_argument("before", type=Path)
     c.add_argument("after", type=Path)
     c.add_argument("--rtol", type=float, default=1e-9)
+    c.add_argument("--out", type=Path, help="also write the summary as JSON")
     args = p.parse_args()
     if args.cmd == "record":
         record(args.out, args.n)
     else:
-        sys.exit(compare(args.before, args.after, args.rtol))
+        sys.exit(compare(args.before, args.after, args.rtol, args.out))
 
 
 if __name__ == "__main__":
