@@ -1,4 +1,4 @@
-"""Command line: `planner sample|solve|evaluate|plot|demo|serve|datagen|train|sweep|report`.
+"""Command line: `planner sample|solve|evaluate|plot|demo|serve|submit|datagen|train|sweep|report`.
 
 Conventions: `-` means stdin/stdout; bad input prints one line `error: ...` and exits with status 2.
 """
@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -14,6 +15,9 @@ from typing import Any
 from pydantic import ValidationError
 
 from planner.scenario import describe_errors
+
+DEFAULT_URL = "http://127.0.0.1:8000"  # where `planner serve` listens by default
+API_KEY_VARIABLE = "PLANNER_API_KEY"  # the service's own variable, so a key need not appear on the command line
 
 
 class CliError(Exception):
@@ -132,6 +136,45 @@ def cmd_serve(args: argparse.Namespace) -> None:
     serve(host=args.host, port=args.port)
 
 
+def _submitted(plan) -> dict:
+    """A plan document (as `planner solve` writes) of a plan answered by the service: the refined plan once it
+    has succeeded, else its guess; with the plan's id, status and error."""
+    from dataclasses import asdict
+
+    extra = {"id": plan.id, "status": plan.status.value, "error": plan.error}
+    if plan.refined is not None:
+        refined = plan.refined
+        return _plan_dict(plan.scenario, refined.states, refined.controls, asdict(refined.solver),
+                          extra | {"init": plan.guess.source if plan.guess else None})
+    if plan.guess is None:
+        raise CliError(f"plan {plan.id} is {plan.status.value} and has no trajectory: {plan.error}")
+    return _plan_dict(plan.scenario, plan.guess.states, plan.guess.controls, None, extra | {"source": plan.guess.source})
+
+
+def cmd_submit(args: argparse.Namespace) -> None:
+    from planner.client.errors import PlannerError
+    from planner.client.sync import Client
+
+    data = _read_json(args.scenario)
+    try:
+        with Client(args.url, api_key=args.api_key or None) as client:
+            handle = client.submit(data, max_iterations=args.max_iterations, timeout_s=args.refine_timeout)
+            plan = handle.wait(args.timeout) if args.wait else handle.plan
+    except PlannerError as exc:
+        raise CliError(str(exc)) from exc
+    _write_json(_submitted(plan), args.output)
+    if plan.refined is not None:
+        m, solver = plan.refined.metrics, plan.refined.solver
+        print(f"plan {plan.id} {plan.status.value}: {solver.status.value}, fuel {m.fuel:.6g}, feasible {m.feasible}, "
+              f"{solver.iterations} SCP iterations, {plan.timings.total_ms:.1f} ms", file=sys.stderr)
+    elif plan.status.terminal:
+        print(f"error: plan {plan.id} {plan.status.value}: {plan.error}", file=sys.stderr)
+        raise SystemExit(1)
+    else:
+        print(f"plan {plan.id} {plan.status.value}: the {plan.guess.source} guess written; "
+              f"`GET {args.url.rstrip('/')}/v1/plans/{plan.id}` for the refined plan", file=sys.stderr)
+
+
 def _delegate(module: str, function: str = "main"):
     """Subcommands of the learning pipeline parse their own arguments (see `planner COMMAND --help`)."""
 
@@ -184,6 +227,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--host", default=None)
     s.add_argument("--port", type=int, default=None)
     s.set_defaults(func=cmd_serve)
+
+    s = sub.add_parser("submit", help="plan a scenario on a running service (the guess; with --wait the refined plan)")
+    s.add_argument("scenario", help="scenario JSON file (or a plan document with one), - for stdin")
+    s.add_argument("--url", default=DEFAULT_URL, help=f"the service (default {DEFAULT_URL})")
+    s.add_argument("--wait", action="store_true", help="wait for the plan to end; exit 1 unless it succeeds")
+    s.add_argument("--timeout", type=float, default=None, help="seconds to wait with --wait (default: until it ends)")
+    s.add_argument("--api-key", default=os.environ.get(API_KEY_VARIABLE), help=f"default: ${API_KEY_VARIABLE}")
+    s.add_argument("--max-iterations", type=int, default=None, help="SCP iterations (default: the service's)")
+    s.add_argument("--refine-timeout", type=float, default=None, help="seconds of refinement (default: the service's)")
+    s.add_argument("-o", "--output", default="-", help="the plan document (as `planner solve` writes)")
+    s.set_defaults(func=cmd_submit)
 
     for name, text in (
         ("datagen", "generate training data with the refiner"),
