@@ -22,6 +22,7 @@ from planner.client.sse import ServerSentEvent
 from planner.scenario import Scenario
 
 API_KEY_HEADER = "X-API-Key"  # the service also takes `Authorization: Bearer KEY`
+JSON_TYPE = "application/json"
 DEFAULT_TIMEOUT_S = 30.0  # connect, read and write timeout of one request beyond any time the server may hold it
 DEFAULT_RETRIES = 3  # retries of a request answered 429 (queue full), each after the service's Retry-After
 MAX_RETRY_WAIT_S = 60.0  # the longest single wait between retries (the service never asks for more)
@@ -72,6 +73,24 @@ def scenario_json(scenario: ScenarioLike) -> dict[str, Any]:
         raise ScenarioInputError(f"scenario{f' in {scenario}' if isinstance(scenario, str) else ''}: "
                                  "expected a JSON object")
     return data
+
+
+def encode(body: Any) -> dict[str, Any]:
+    """The request's content and its type: JSON, with numpy arrays and scalars (a scenario built with numpy)
+    as plain numbers; nothing for a request without a body."""
+    if body is None:
+        return {}
+    try:
+        content = json.dumps(body, default=_plain, allow_nan=False).encode()
+    except (TypeError, ValueError) as exc:
+        raise ScenarioInputError(f"request body: {exc}") from exc
+    return {"content": content, "headers": {"Content-Type": JSON_TYPE}}
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, np.ndarray | np.generic):
+        return value.tolist()
+    raise TypeError(f"{type(value).__name__} is not a JSON value")
 
 
 def plan_options(warm_start: bool | None, max_iterations: int | None, timeout_s: float | None) -> dict[str, Any]:

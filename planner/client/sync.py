@@ -49,7 +49,7 @@ class Client:
 
     def _request(self, call: Call) -> httpx.Response:
         try:
-            return self._http.request(call.method, call.path, json=call.json, params=call.params,
+            return self._http.request(call.method, call.path, params=call.params, **protocol.encode(call.json),
                                       timeout=call.timeout(self.timeout))
         except httpx.TransportError as exc:
             raise protocol.unreachable(exc, self._http.base_url) from exc

@@ -120,16 +120,26 @@ def test_a_scenario_may_be_a_scenario_a_dict_a_json_file_or_a_plan_document(clie
     path.write_text(scenario.model_dump_json())
     plan_doc = tmp_path / "plan.json"
     plan_doc.write_text(json.dumps({"scenario": scenario.model_dump(mode="json")}))
-    guesses = [client.guess(s) for s in (scenario, scenario.model_dump(mode="json"), str(path), path, plan_doc)]
+    as_numpy = {**scenario.model_dump(mode="json"), "dt": np.float64(scenario.dt), "horizon": np.int64(scenario.horizon),
+                "agents": [{"start": np.array(a.start), "goal": np.array(a.goal)} for a in scenario.agents]}
+    kinds = (scenario, scenario.model_dump(mode="json"), as_numpy, str(path), path, plan_doc)
+    guesses = [client.guess(s) for s in kinds]
     for g in guesses[1:]:
         np.testing.assert_array_equal(g.states, guesses[0].states)
     assert guesses[0].source == "mlp" and guesses[0].family == "di2d-10"
 
 
-@pytest.mark.parametrize("bad, reason", [("missing.json", "No such file"), (42, "expected a planner.Scenario")])
-def test_a_scenario_argument_the_client_cannot_send_is_refused_before_any_request(client, bad, reason, tmp_path):
-    with pytest.raises(ScenarioInputError, match=reason):
-        client.guess(str(tmp_path / bad) if isinstance(bad, str) else bad)
+@pytest.mark.parametrize("bad, reason", [
+    ("missing.json", "No such file"),
+    (42, "expected a planner.Scenario"),
+    ({**small(1), "dt": float("nan")}, "JSON compliant"),
+    ({**small(1), "dt": object()}, "not a JSON value"),
+])
+def test_a_scenario_argument_the_client_cannot_send_is_refused_before_any_request(url, bad, reason, tmp_path):
+    transport = Recording()
+    with Client(url, api_key=KEY, transport=transport) as c, pytest.raises(ScenarioInputError, match=reason):
+        c.guess(str(tmp_path / bad) if isinstance(bad, str) else bad)
+    assert transport.statuses == []
 
 
 def test_solve_sample_and_models_answer_typed_results(client):
