@@ -315,3 +315,25 @@ def test_sse_frames_join_data_lines_skip_comments_and_keep_the_last_id():
 def test_sse_frames_without_data_dispatch_nothing_and_a_field_without_colon_is_empty():
     assert feed(["event: guess", "", "data", "", "event: x\r\n", "data:  two spaces", ""]) == [
         ServerSentEvent("message", ""), ServerSentEvent("x", " two spaces")]
+
+
+def test_planner_submit_wait_for_a_plan_that_fails_writes_it_and_exits_1(client, url, tmp_path, capsys):
+    path = tmp_path / "slow.json"
+    path.write_text(json.dumps(slow()))
+    with pytest.raises(SystemExit) as caught:
+        main(["submit", str(path), "--url", url, "--api-key", KEY, "--wait", "--refine-timeout", "1"])
+    assert caught.value.code == 1
+    captured = capsys.readouterr()
+    doc = json.loads(captured.out)
+    assert doc["status"] == "failed" and doc["error"] and doc["solver"] is None
+    assert captured.err.startswith(f"error: plan {doc['id']} failed: ") and captured.err.count("\n") == 1
+
+
+def test_planner_submit_wait_past_its_timeout_is_one_error_line(client, url, tmp_path, capsys):
+    path = tmp_path / "slow.json"
+    path.write_text(json.dumps(slow()))
+    assert main(["submit", str(path), "--url", url, "--api-key", KEY, "--wait", "--timeout", str(STILL_RUNNING_S)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: plan ") and " is still " in err and err.count("\n") == 1
+    plan_id = err.split()[2]
+    assert client.plan(plan_id).cancel().status is JobStatus.CANCELLED
