@@ -22,7 +22,7 @@ from planner.client.sse import ServerSentEvent
 from planner.scenario import Scenario
 
 API_KEY_HEADER = "X-API-Key"  # the service also takes `Authorization: Bearer KEY`
-JSON_TYPE = "application/json"
+JSON_TYPE = "application/json"  # the service refuses a JSON body sent as another type (415)
 DEFAULT_TIMEOUT_S = 30.0  # connect, read and write timeout of one request beyond any time the server may hold it
 DEFAULT_RETRIES = 3  # retries of a request answered 429 (queue full), each after the service's Retry-After
 MAX_RETRY_WAIT_S = 60.0  # the longest single wait between retries (the service never asks for more)
@@ -70,8 +70,8 @@ def scenario_json(scenario: ScenarioLike) -> dict[str, Any]:
     if isinstance(data, dict) and "scenario" in data and "agents" not in data:
         data = data["scenario"]
     if not isinstance(data, dict):
-        raise ScenarioInputError(f"scenario{f' in {scenario}' if isinstance(scenario, str) else ''}: "
-                                 "expected a JSON object")
+        where = "" if isinstance(scenario, Mapping) else f" in {scenario}"
+        raise ScenarioInputError(f"scenario{where}: expected a JSON object")
     return data
 
 
