@@ -6,7 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: serve demo test lint docs bench venv clean container-test loadtest
+.PHONY: serve demo test lint docs bench venv clean container-test loadtest fuzz soak
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -28,6 +28,16 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python scripts/structure.py
+
+# Schemathesis against the service in-process, as in `make test` but with more examples per operation.
+FUZZ_EXAMPLES ?= 200
+fuzz: $(STAMP)
+	PLANNER_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) $(BIN)/python -m pytest tests/service/test_fuzz.py -rxX
+
+# Soak with faults on loopback: mixed load, worker kills, one restart; writes bench/results/soak.json.
+SOAK_S ?= 120
+soak: $(STAMP)
+	$(BIN)/python bench/soak.py --duration $(SOAK_S)
 
 # Benchmark tables in docs/ are generated from bench/results/*.json.
 docs: $(STAMP)

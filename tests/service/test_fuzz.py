@@ -1,0 +1,155 @@
+"""Schemathesis against the service in-process (its ASGI integration; no network): every operation of the
+OpenAPI document with every built-in check, in positive and negative generation, then the stateful phase
+(call sequences chained by the links schemathesis infers from the document: a created plan's id feeds its
+GET, DELETE, events and plot). The number of examples is bounded so that the suite stays within CI's budget;
+`make fuzz` runs the same tests with more examples (PLANNER_FUZZ_EXAMPLES).
+
+A check is switched off only on the operations listed in OFF, each with its reason. One that fails because
+of an open defect carries the issue's defect number: test_known_defect_still_fails runs it alone on those
+operations as an expected failure, so a fix shows up as an unexpected pass."""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import pytest
+import schemathesis
+from fastapi import FastAPI
+from hypothesis import HealthCheck, settings
+from schemathesis.checks import CHECKS, load_all_checks
+from schemathesis.config import SchemathesisConfig
+from schemathesis.python import asgi
+
+from service.app import app_context, create_app
+from service.core.config import Settings
+
+EXAMPLES = int(os.environ.get("PLANNER_FUZZ_EXAMPLES", "10"))  # per operation and phase: a smoke run for CI
+STATEFUL_STEPS = 6  # calls per stateful scenario: room for create -> read -> events/plot -> cancel -> read
+BASE_URL = "http://127.0.0.1"  # the Host a local client sends (the service may refuse other hosts)
+READY_WITHIN_S = 60.0  # bound on the service's start (models, worker processes); never an expected duration
+POLL_S = 0.1
+FUZZ_SETTINGS = settings(
+    max_examples=EXAMPLES,
+    deadline=None,  # refinements run in worker processes; their duration is not the property under test
+    derandomize=True,  # the same cases on every run of the same code, so CI is reproducible
+    suppress_health_check=list(HealthCheck),  # scenario bodies are large and slow to generate by design
+)
+
+
+
+PLAN_READS = ("GET /v1/plans/{plan_id}", "GET /v1/plans/{plan_id}/events", "GET /v1/plans/{plan_id}/plot.png")
+SCENARIO_BODIES = ("POST /v1/plans", "POST /v1/guess", "POST /v1/solve", "POST /v1/evaluate")
+
+
+@dataclass(frozen=True)
+class Off:
+    """A check switched off on some operations: `defect` names the open defect of the issue that makes it fail
+    (then `example`, the request the fuzzer found, replays in test_known_defect_still_fails as an expected
+    failure), or is None for a check whose premise the API does not share (`why` says which)."""
+
+    check: str
+    operations: tuple[str, ...]
+    why: str
+    defect: str | None = None
+    example: dict[str, Any] = field(default_factory=dict)  # keyword arguments of APIOperation.Case
+
+
+OFF: tuple[Off, ...] = (
+    Off("use_after_free", PLAN_READS, "DELETE cancels a plan, it does not delete it: the cancelled plan stays "
+        "readable (status cancelled) until its result TTL, as the API documents"),
+    Off("positive_data_acceptance", SCENARIO_BODIES, "a scenario has cross-field rules JSON Schema cannot state "
+        "(vector lengths set by the dynamics, starts and goals clear of obstacles, arrays shaped by the horizon); "
+        "the 422 names the field, and negative_data_rejection still runs"),
+    Off("allow_header_conformance", ("GET /v1/plans/{plan_id}", "DELETE /v1/plans/{plan_id}"),
+        "a 405's Allow header names the methods of one route of the path (GET), not every route's (GET, DELETE)",
+        defect="new: 405 Allow header", example={"method": "OPTIONS", "path_parameters": {"plan_id": "0" * 32}}),
+)
+KNOWN_DEFECTS = tuple(off for off in OFF if off.defect is not None)
+
+
+def _config() -> SchemathesisConfig:
+    """Schemathesis' configuration, given here rather than discovered (so nothing depends on the working
+    directory): every check on, except each entry of OFF on its operations."""
+    blocks = [f"[[operations]]\ninclude-name = {list(off.operations)!r}\nchecks.{off.check}.enabled = false\n"
+              for off in OFF]
+    return SchemathesisConfig.from_str("\n".join(blocks).replace("'", '"'))
+
+
+class KeepRunning:
+    """The app behind a lifespan that starts its runtime (store, models, workers) once and stops it only once
+    `final` is set. Schemathesis' pytest plugin ends an ASGI app's lifespan after every test and starts it
+    again on the next call; this keeps one service with its plans for the whole module instead."""
+
+    def __init__(self, app: FastAPI):
+        self.app, self.final, self._running = app, False, None
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "lifespan":
+            return await self.app(scope, receive, send)
+        while True:
+            message = await receive()
+            if message["type"] == "lifespan.startup":
+                if self._running is None:
+                    self._running = app_context(self.app)
+                    await self._running.__aenter__()
+                await send({"type": "lifespan.startup.complete"})
+            elif message["type"] == "lifespan.shutdown":
+                if self.final and self._running is not None:
+                    await self._running.__aexit__(None, None, None)
+                    self._running = None
+                await send({"type": "lifespan.shutdown.complete"})
+                return
+
+
+# Built at import (cheap: nothing starts until the first call). The store is in memory: nothing outlives it.
+SERVICE = KeepRunning(create_app(Settings(store_path=":memory:", workers=2, queue_size=8, job_timeout_s=60)))
+schema = schemathesis.openapi.from_dict(SERVICE.app.openapi(), config=_config())
+schema.app = SERVICE  # what from_asgi sets; from_asgi itself would start the service at import to read the document
+
+
+@pytest.fixture(scope="module", autouse=True)
+def service():
+    """The service started and ready before the first case, stopped after the last."""
+    with asgi.get_client(SERVICE) as client:
+        deadline = time.monotonic() + READY_WITHIN_S
+        while client.get(f"{BASE_URL}/readyz").status_code != 200 and time.monotonic() < deadline:
+            time.sleep(POLL_S)
+    yield
+    SERVICE.final = True
+    with asgi.get_client(SERVICE):  # a lifespan to end (the plugin ended the last test's)
+        pass
+    asgi.shutdown_lifespans()
+
+
+@schema.parametrize()
+@FUZZ_SETTINGS
+def test_every_operation_conforms_to_its_document(case):
+    case.call_and_validate(base_url=BASE_URL)
+
+
+class CallSequences(schema.as_state_machine()):
+    def get_call_kwargs(self, case):
+        return {"base_url": BASE_URL}
+
+
+def test_call_sequences_conform_to_the_document():
+    CallSequences.run(settings=settings(FUZZ_SETTINGS, stateful_step_count=STATEFUL_STEPS))
+
+
+def _known_cases():
+    for off in KNOWN_DEFECTS:
+        for label in off.operations:
+            yield pytest.param(off, label, id=f"{off.check}-{label}",
+                               marks=pytest.mark.xfail(reason=f"defect {off.defect}: {off.why}"))
+
+
+@pytest.mark.parametrize(("known", "label"), list(_known_cases()))
+def test_known_defect_still_fails(known: Off, label: str):
+    """The request the fuzzer found, checked by the failing check alone."""
+    load_all_checks()
+    method, path = label.split(" ", 1)
+    case = schema[path][method].Case(**known.example)
+    case.call_and_validate(base_url=BASE_URL, checks=CHECKS.get_by_names([known.check]))
