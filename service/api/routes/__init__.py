@@ -5,6 +5,6 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from service.api.routes import discovery, ops, plans, sync
+from service.api.routes import discovery, ops, plans, sync, ui
 
-ROUTERS: tuple[APIRouter, ...] = (plans.router, sync.router, discovery.router, ops.router)
+ROUTERS: tuple[APIRouter, ...] = (plans.router, sync.router, discovery.router, ops.router, ui.router)
