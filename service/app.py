@@ -1,6 +1,10 @@
 """App factory and lifecycle: `create_app(settings)`; `app_context(app)` starts and stops the runtime parts
 (store, models, worker pool, dispatcher). FastAPI's lifespan uses it; in-process tests may enter it directly,
-since httpx's ASGITransport runs no lifespan events."""
+since httpx's ASGITransport runs no lifespan events.
+
+The app answers only the configured Host names (DNS rebinding), CORS only for configured origins, and
+serves its API docs' scripts and styles itself (fastapi-offline), so /docs and /redoc work without internet.
+"""
 
 from __future__ import annotations
 
@@ -10,16 +14,21 @@ import logging
 from collections.abc import AsyncIterator
 
 from fastapi import FastAPI
+from fastapi_offline import FastAPIOffline
+from starlette.middleware.cors import CORSMiddleware
+from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from planner import FAMILIES, sample
 from service import worker
 from service.api import errors
 from service.api.routes import ROUTERS
 from service.core.config import Settings
+from service.core.shutdown import Shutdown
 from service.core.state import ServiceState
 from service.guess_adapter import load_models, make_guess
 from service.jobs import JobManager, RefineJob
 from service.metrics import MetricsMiddleware, ServiceMetrics
+from service.plot import PlotRenderer
 from service.pool import RefinePool
 from service.store import JobStore
 
@@ -29,6 +38,10 @@ WARMUP_SEED = 0  # any scenario of a family pays its first-call costs
 DESCRIPTION = ("An instant trajectory from the network for a spacecraft-swarm scenario, and the plan refined by SCP "
                "on OSQP (warm-started from it) asynchronously. Every answer reports fuel, constraint violations and "
                "latency.")
+CORS_METHODS = ["GET", "POST", "DELETE"]  # every method the API answers
+CORS_HEADERS = ["Content-Type", "X-API-Key", "Authorization"]  # what a client sends: the body type, the key
+CORS_EXPOSED = ["Location", "Retry-After"]  # what a client reads: the new plan, when to retry
+SWAGGER_UI = {"validatorUrl": None}  # no badge from Swagger's online validator: the docs page loads nothing remote
 
 
 def limit_blas_threads(n: int) -> None:
@@ -92,11 +105,23 @@ def create_app(settings: Settings | None = None, refine_job: RefineJob = worker.
     """The service app. `refine_job` is what a worker runs for each plan (a picklable module-level function)."""
     settings = settings or Settings()
     metrics = ServiceMetrics()
-    app = FastAPI(title="Swarm planner", version="1", description=DESCRIPTION, lifespan=_lifespan,
-                  separate_input_output_schemas=False)
+    app = FastAPIOffline(title="Swarm planner", version="1", description=DESCRIPTION, lifespan=_lifespan,
+                         separate_input_output_schemas=False, swagger_ui_parameters=SWAGGER_UI)
     app.state.svc = ServiceState(settings=settings, metrics=metrics, refine_job=refine_job)
+    app.state.shutdown = Shutdown()
+    app.state.plots = PlotRenderer(settings.plot_renders)
     for router in ROUTERS:
         app.include_router(router)
+    # The last added is the outermost: metrics count every request, a wrong Host included.
+    if settings.cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=CORS_METHODS,
+                           allow_headers=CORS_HEADERS, expose_headers=CORS_EXPOSED)
+    app.add_middleware(TrustedHostMiddleware, allowed_hosts=settings.trusted_hosts)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
     errors.install(app)
     return app
+
+
+def begin_shutdown(app: FastAPI) -> None:
+    """The server has begun to stop: open event streams send their last event, long-polls answer 503."""
+    app.state.shutdown.begin()

@@ -1,5 +1,9 @@
 """Checks every /v1 request passes before FastAPI reads its body: the API key, the body size, the body type.
 
+A JSON body must be declared `application/json` (415 otherwise): a browser sends a cross-site POST
+without asking the service first (a CORS "simple" request) only as text/plain, a form or with no type at
+all, so refusing those keeps web pages from driving a service that has no API key.
+
 FastAPI reads and parses a typed body before any dependency runs, so an `Annotated` dependency could
 neither refuse a client without the key before its body is read nor stop a body past `max_body_bytes`
 while it streams in. `GuardedRoute` (FastAPI's custom-route hook, which runs after routing, so metrics
@@ -10,7 +14,6 @@ and makes the service's validation context current while FastAPI validates the t
 from __future__ import annotations
 
 import email.message
-import json
 import secrets
 from collections.abc import Callable, Coroutine
 from typing import Any
@@ -70,21 +73,9 @@ def _is_json_type(content_type: str) -> bool:
     return message.get_content_maintype() == "application" and (subtype == "json" or subtype.endswith("+json"))
 
 
-def _is_json(body: bytes) -> bool:
-    try:
-        json.loads(body)
-    except ValueError:
-        return False
-    return True
-
-
-def _replaying(request: Request, body: bytes, as_json: bool) -> Request:
+def _replaying(request: Request, body: bytes) -> Request:
     """A request on the same scope whose receive hands out `body` once, then the client's next messages
-    (a disconnect, which streaming answers listen for); `as_json` declares the body application/json."""
-    scope = request.scope
-    if as_json:
-        headers = [(k, v) for k, v in scope["headers"] if k != b"content-type"] + [(b"content-type", JSON.encode())]
-        scope = {**scope, "headers": headers}
+    (a disconnect, which streaming answers listen for)."""
     sent = False
 
     async def receive() -> Message:
@@ -94,12 +85,12 @@ def _replaying(request: Request, body: bytes, as_json: bool) -> Request:
             return {"type": "http.request", "body": body, "more_body": False}
         return await request.receive()
 
-    return Request(scope, receive)
+    return Request(request.scope, receive)
 
 
 class GuardedRoute(APIRoute):
     """An APIRoute that checks the API key (401), reads the body within the limit (413), refuses an empty
-    body (400) and a non-JSON one sent as another type (415), then runs the endpoint."""
+    body (400) and one not declared JSON (415), then runs the endpoint."""
 
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         endpoint = super().get_route_handler()
@@ -109,19 +100,16 @@ class GuardedRoute(APIRoute):
             settings = request.app.state.svc.settings
             check_api_key(settings.api_key, request.headers)
             body = await read_limited(request, settings.max_body_bytes)
-            as_json = False
             if body_model is not None:
                 if not body.strip():
                     raise HTTPException(400, f"request body is empty: expected a JSON object ({body_model.__name__})")
                 content_type = request.headers.get("content-type")
-                if content_type and not _is_json_type(content_type) and not _is_json(body):
-                    raise HTTPException(415, f"request body is not JSON (Content-Type: {content_type}); "
-                                             "send application/json")
-                # A body without a type, or JSON under another type (curl -d), is read as JSON, as it always was.
-                as_json = not content_type or not _is_json_type(content_type)
+                if not content_type or not _is_json_type(content_type):
+                    raise HTTPException(415, f"request body must be sent as Content-Type: {JSON} "
+                                             f"(got {content_type or 'none'})")
             token = VALIDATION_CONTEXT.set(settings.validation_context)
             try:
-                return await endpoint(_replaying(request, body, as_json))
+                return await endpoint(_replaying(request, body))
             finally:
                 VALIDATION_CONTEXT.reset(token)
 

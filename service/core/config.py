@@ -6,9 +6,10 @@ Each default's reason is in its field's description.
 from __future__ import annotations
 
 import os
+from typing import Annotated
 
 from pydantic import Field, SecretStr, field_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from planner import Limits, Scenario
 from planner.guesses import DEFAULT_MODEL_DIR
@@ -57,11 +58,29 @@ class Settings(BaseSettings):
     max_wait_s: float = Field(30.0, ge=0, description="cap on GET /v1/plans/{id}?wait=, below common proxy "
                               "idle timeouts")
     log_level: str = Field("info", description="uvicorn's default: startup, worker restarts and errors")
+    allowed_hosts: Annotated[list[str], NoDecode] = Field(
+        default_factory=list, description="Host header values answered, comma-separated ('*': any); empty: "
+        "127.0.0.1, localhost and the bind host, so a web page cannot reach a loopback service by DNS rebinding")
+    cors_origins: Annotated[list[str], NoDecode] = Field(
+        default_factory=list, description="browser origins allowed to call the API cross-site, comma-separated; "
+        "empty: none (no CORS headers), since a mission tool in a browser is the exception")
+    plot_renders: int = Field(2, ge=1, description="plot.png renders running or waiting at once; more answer 429: "
+                              "matplotlib draws one figure at a time and each takes seconds of CPU")
 
     @field_validator("api_key")
     @classmethod
     def _empty_key_is_none(cls, v: SecretStr | None) -> SecretStr | None:
         return v if v is not None and v.get_secret_value() else None
+
+    @field_validator("allowed_hosts", "cors_origins", mode="before")
+    @classmethod
+    def _comma_separated(cls, v: object) -> object:
+        return [item.strip() for item in v.split(",") if item.strip()] if isinstance(v, str) else v
+
+    @property
+    def trusted_hosts(self) -> list[str]:
+        """The Host header values answered: `allowed_hosts`, or the loopback names and the bind host."""
+        return self.allowed_hosts or list(dict.fromkeys(["127.0.0.1", "localhost", self.host]))
 
     @property
     def limits(self) -> Limits:

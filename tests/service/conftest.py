@@ -35,7 +35,7 @@ class Running:
 
     async def __aenter__(self) -> httpx.AsyncClient:
         await self._ctx.__aenter__()
-        self.client = httpx.AsyncClient(transport=httpx.ASGITransport(app=self.app), base_url="http://test",
+        self.client = httpx.AsyncClient(transport=httpx.ASGITransport(app=self.app), base_url="http://127.0.0.1",
                                         timeout=CLIENT_TIMEOUT_S)
         return self.client
 

@@ -101,14 +101,6 @@ async def test_form_encoded_body_answers_415(client):
     assert "application/json" in r.json()["detail"]
 
 
-@pytest.mark.parametrize("content_type", [None, "text/plain", "application/x-www-form-urlencoded"])
-async def test_a_json_body_is_read_as_json_whatever_its_declared_type(client, content_type):
-    headers = {"content-type": content_type} if content_type else {}
-    r = await client.post("/v1/guess", content=jsonio.dumps(GOOD), headers=headers)
-    assert r.status_code == 200, r.text
-    assert r.json()["guess"]["source"] == "mlp"
-
-
 async def test_oversized_bodies_answer_413_declared_or_streamed(client):
     limit = Settings().max_body_bytes
     r = await client.post("/v1/guess", content=b" " * (limit + 1), headers={"content-type": "application/json"})

@@ -2,28 +2,28 @@
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 from collections.abc import AsyncIterator
 from typing import Annotated
 
-import numpy as np
-from fastapi import Body, HTTPException, Query
+from fastapi import Body, Depends, HTTPException, Query, Request
 from fastapi.responses import Response, StreamingResponse
 
 from service import jsonio
 from service.api import examples, schemas
-from service.api.admission import admit
+from service.api.admission import admit, check_capacity
 from service.api.deps import PlanId, PlanRow, State, find_row
 from service.api.encoding import JSON, fragment, resource, sse
 from service.api.errors import BODY_ERRORS
 from service.api.guard import guarded_router
-from service.core.config import admitted
+from service.api.offload import sized
+from service.core.shutdown import Stopping
 from service.core.status import JobStatus
-from service.plot import render_png
+from service.plot import PlotRenderer, PlotsBusy
 
 SSE_KEEPALIVE_S = 15.0  # below common proxy idle timeouts, so a long refinement keeps its stream open
 EXPIRED = "expired"
+RESTART_RETRY_AFTER_S = 10  # Retry-After of a long-poll cut by a shutdown: a restart takes seconds
+INTERRUPTED = "the service is shutting down; the plan is kept and resumes when the service restarts"
 
 router = guarded_router("/plans", tags=["plans"])
 
@@ -45,36 +45,43 @@ async def create_plan(
     req: Annotated[schemas.PlanRequest, Body(openapi_examples=examples.scenario_examples(
         {"warm_start": True, "max_iterations": 40}))],
 ) -> Response:
-    job, guess = admit(svc, req, persist=True)
+    job, guess = await sized(req.scenario, admit, svc, req, persist=True)
+    check_capacity(svc)  # again: a large guess ran in a thread, while other plans may have been admitted
     row = svc.jobs.submit(job, jsonio.dumps(guess), jsonio.dumps(job.scenario))
     return Response(resource(row), status_code=202, media_type=JSON, headers={"Location": f"/v1/plans/{job.id}"})
 
 
 @router.get("/{plan_id}", summary="A plan; optionally long-poll until it ends", response_model=schemas.PlanResource,
-            responses={404: {"model": schemas.ErrorAnswer}})
-async def get_plan(svc: State, plan_id: PlanId, wait: Wait = None) -> Response:
+            responses={404: {"model": schemas.ErrorAnswer},
+                       503: {"model": schemas.ErrorAnswer, "description": "the service began to shut down during "
+                             "the long-poll; see Retry-After"}})
+async def get_plan(svc: State, plan_id: PlanId, shutdown: Stopping, wait: Wait = None) -> Response:
     job = svc.jobs.live(plan_id)
     if job is not None and wait:
-        with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(job.done.wait(), min(wait, svc.settings.max_wait_s))
+        await shutdown.wait_for(job.done, min(wait, svc.settings.max_wait_s))
+        if shutdown.begun and not job.done.is_set():
+            raise HTTPException(503, INTERRUPTED, headers={"Retry-After": str(RESTART_RETRY_AFTER_S)})
     return Response(resource(find_row(svc, plan_id)), media_type=JSON)
 
 
 @router.get(
     "/{plan_id}/events",
-    summary="Server-Sent Events: `guess`, then `refined` or `failed`, then the stream ends",
+    summary="Server-Sent Events: `guess`, then `refined` or `failed` (or `shutdown`), then the stream ends",
     response_class=StreamingResponse,
     responses={200: {"content": {"text/event-stream": {}}}, 404: {"model": schemas.ErrorAnswer}},
 )
-async def plan_events(svc: State, plan_id: PlanId, first: PlanRow) -> StreamingResponse:
+async def plan_events(svc: State, plan_id: PlanId, first: PlanRow, shutdown: Stopping) -> StreamingResponse:
     async def stream() -> AsyncIterator[bytes]:
         yield sse("guess", first["guess"] or "null")
         job = svc.jobs.live(plan_id)
         while job is not None and not job.done.is_set():
-            try:
-                await asyncio.wait_for(job.done.wait(), SSE_KEEPALIVE_S)
-            except TimeoutError:
-                yield b": keep-alive\n\n"
+            await shutdown.wait_for(job.done, SSE_KEEPALIVE_S)
+            if job.done.is_set():
+                break
+            if shutdown.begun:
+                yield sse("shutdown", jsonio.dumps({"id": plan_id, "status": job.status, "error": INTERRUPTED}))
+                return
+            yield b": keep-alive\n\n"
         row = svc.store.get(plan_id)
         if row is not None and row["status"] == JobStatus.SUCCEEDED:
             yield sse("refined", jsonio.dumps({"id": plan_id, "status": JobStatus.SUCCEEDED,
@@ -89,19 +96,22 @@ async def plan_events(svc: State, plan_id: PlanId, first: PlanRow) -> StreamingR
                              headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
 
 
-def _states(section: str | None) -> np.ndarray | None:
-    return np.asarray(jsonio.loads(section)["states"], dtype=float) if section else None
+def get_plots(request: Request) -> PlotRenderer:
+    return request.app.state.plots
 
 
 @router.get(
     "/{plan_id}/plot.png",
     summary="PNG: guess dashed, refined solid, safety circles",
     response_class=Response,
-    responses={200: {"content": {"image/png": {}}}, 404: {"model": schemas.ErrorAnswer}},
+    responses={200: {"content": {"image/png": {}}}, 404: {"model": schemas.ErrorAnswer},
+               429: {"model": schemas.ErrorAnswer, "description": "every plot slot is drawing; see Retry-After"}},
 )
-async def plan_plot(row: PlanRow) -> Response:
-    scenario = admitted(jsonio.loads(row["scenario"]))
-    png = await asyncio.to_thread(render_png, scenario, _states(row["refined"]), _states(row["guess"]))
+async def plan_plot(row: PlanRow, plots: Annotated[PlotRenderer, Depends(get_plots)]) -> Response:
+    try:
+        png = await plots.png(row)
+    except PlotsBusy as exc:
+        raise HTTPException(429, str(exc), headers={"Retry-After": str(exc.retry_after)}) from None
     return Response(png, media_type="image/png", headers={"Cache-Control": "no-cache"})
 
 

@@ -13,11 +13,13 @@ from fastapi.responses import Response
 from planner import evaluate
 from service import jsonio
 from service.api import examples, schemas
-from service.api.admission import admit, guess_for
+from service.api.admission import admit, check_capacity, guess_for
 from service.api.deps import State
 from service.api.encoding import JSON, json_response
 from service.api.errors import BODY_ERRORS
 from service.api.guard import guarded_router
+from service.api.offload import sized
+from service.core.shutdown import SHUTTING_DOWN, Stopping
 from service.core.status import JobStatus
 from service.guess_adapter import guess_document
 from service.jobs import Failure
@@ -35,7 +37,8 @@ async def post_guess(
     svc: State,
     req: Annotated[schemas.GuessRequest, Body(openapi_examples=examples.scenario_examples())],
 ) -> Response:
-    return Response(jsonio.dumps({"guess": guess_document(guess_for(svc, req.scenario))}), media_type=JSON)
+    g = await sized(req.scenario, guess_for, svc, req.scenario)  # a large guess runs in a thread, off the loop
+    return Response(await sized(req.scenario, jsonio.dumps, {"guess": guess_document(g)}), media_type=JSON)
 
 
 @router.post(
@@ -50,19 +53,24 @@ async def post_solve(
     svc: State,
     req: Annotated[schemas.SolveRequest, Body(openapi_examples=examples.scenario_examples(
         {"max_iterations": 40, "timeout_s": 20}))],
+    shutdown: Stopping,
 ) -> Response:
-    job, guess = admit(svc, req, persist=False)
+    job, guess = await sized(req.scenario, admit, svc, req, persist=False)
+    check_capacity(svc)  # again: a large guess ran in a thread, while other plans may have been admitted
     svc.jobs.submit(job, None, b"")
     timeout = job.options["timeout_s"]
     deadline = max(DEADLINE_FACTOR * timeout, timeout + DEADLINE_SLACK_S)
     try:
-        await asyncio.wait_for(job.done.wait(), deadline)
+        await asyncio.wait_for(shutdown.wait_for(job.done, None), deadline)
     except TimeoutError:
         svc.jobs.cancel(job, "no result within the deadline")
         raise HTTPException(504, f"no refined plan within {deadline:g} s (queued or running too long)") from None
     except asyncio.CancelledError:  # the client went away
         svc.jobs.cancel(job, "the client disconnected")
         raise
+    if not job.done.is_set():  # the service began to shut down first
+        svc.jobs.cancel(job, SHUTTING_DOWN)
+        raise HTTPException(503, SHUTTING_DOWN)
     if job.status != JobStatus.SUCCEEDED:
         raise HTTPException(FAILURE_STATUS.get(job.failure, 500), job.error or job.status)
     body = jsonio.dumps({"guess": guess, "refined": jsonio.fragment(job.refined), "timings": job.timings()})
@@ -74,5 +82,6 @@ async def post_solve(
 async def post_evaluate(
     req: Annotated[schemas.EvaluateRequest, Body(openapi_examples=examples.evaluate_examples())],
 ) -> Response:
-    metrics = evaluate(req.scenario, np.asarray(req.states, dtype=float), np.asarray(req.controls, dtype=float))
+    metrics = await sized(req.scenario, evaluate, req.scenario, np.asarray(req.states, dtype=float),
+                          np.asarray(req.controls, dtype=float))
     return json_response({"metrics": metrics.to_dict()})
