@@ -9,7 +9,8 @@ stops polishing: where polishing fails it fails every time, and each try costs a
 Each solution gives a finished candidate and, where no two agents nearly touch, a vertex candidate; a clear
 vertex whose multipliers meet the optimality conditions ends the phase (the LP optimum without collision
 rows, else a KKT point). Where no candidate is feasible (ADMM residuals beyond the margin), one more solve
-about the best one with a wider margin. The best candidate is feasible with least fuel, else least violation.
+about the best one with a wider margin (under a time limit: while its promise holds, and bounded by it).
+The best candidate is feasible with least fuel, else least violation.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ def final_phase(state: RunState, z: np.ndarray, warm: bool) -> list[Candidate]:
         if vertex is not None:
             extra.append(Candidate.of(state.problem.scenario, *vertex))
     candidates = candidates + extra or [state.candidate(z)]
-    if qp.k_rows and not any(c.feasible for c in candidates):
+    if qp.k_rows and not any(c.feasible for c in candidates) and not state.past_promise():
         _wider_margin_solve(state, candidates)
     return candidates
 
@@ -63,7 +64,7 @@ def _proximal_solves(state: RunState, z: np.ndarray, warm: bool
             break
         qp.update_settings(eps_abs=eps, eps_rel=eps, polishing=eps < POLISH_BELOW and polish_ok)
         qp.relinearize(z, state.margin, final=True, rho=qp.final_rho() if grown else None)
-        res = qp.solve()
+        res = state.solve()
         if res.x is None or not np.all(np.isfinite(res.x)):
             break
         step = float(np.abs(res.x[w_cols] - z[w_cols]).max())
@@ -109,7 +110,7 @@ def _wider_margin_solve(state: RunState, candidates: list[Candidate]) -> None:
     state.margin = WIDE_MARGIN * p.settings.pattern.collision_margin
     qp.update_settings(eps_abs=p.settings.final.eps_exact, eps_rel=p.settings.final.eps_exact, polishing=True)
     qp.relinearize(zb, state.margin, final=True)
-    res = qp.solve()
+    res = state.solve(until_promise=True)  # past the deadline it may still make the plan feasible
     if res.x is not None and np.all(np.isfinite(res.x)):
         candidates.append(state.candidate(res.x))
         state.history.append(IterationRecord(len(state.history) + 1, p.fuel(res.x), p.max_slack(res.x), float("nan"),

@@ -25,8 +25,8 @@ def scp_loop(state: RunState, z: np.ndarray) -> tuple[SolverStatus, str, np.ndar
     stuck = 0  # consecutive loop iterations that did not move
     for it in range(1, p.settings.max_iterations + 1 if qp.k_rows else 1):
         if state.past_deadline():
-            return SolverStatus.TIME_LIMIT, f"stopped after {p.settings.time_limit_s} s", z
-        res = qp.solve()
+            return SolverStatus.TIME_LIMIT, state.stop_message(), z
+        res = state.solve()
         if res.x is None or not np.all(np.isfinite(res.x)):
             return SolverStatus.ERROR, f"OSQP returned no solution ({res.info.status})", z
         step = float(np.abs(p.positions(res.x) - p.positions(z)).max())

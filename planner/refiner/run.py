@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
@@ -14,7 +15,7 @@ from planner.refiner.problem import Problem
 from planner.refiner.result import Candidate, RefineResult, SolverStatus
 from planner.refiner.settings import RefinerSettings
 from planner.refiner.start import check_start, first_iterate, initial_plan
-from planner.refiner.state import RunState
+from planner.refiner.state import RunState, StopCheck
 from planner.scenario import Scenario
 
 # `solve_subproblem` tightens OSQP's tolerance beyond eps_exact until polishing succeeds, within these steps ...
@@ -27,19 +28,25 @@ def refine(
     states: np.ndarray | None = None,
     controls: np.ndarray | None = None,
     settings: RefinerSettings | None = None,
+    *,
+    should_stop: StopCheck | None = None,
 ) -> RefineResult:
     """Refine a plan for `scenario` from the initial iterate (states (N, T+1, nx), controls (N, T, nu)); the
-    controls from the states when only states are given; the cold start when None."""
-    return _run(Problem.of(scenario, settings), states, controls)
+    controls from the states when only states are given; the cold start when None.
+
+    should_stop: asked where the time limit is checked (between solves); when it answers True the run stops
+    as at its time limit (status time_limit, the best plan so far). A caller's cooperative cancel."""
+    return _run(Problem.of(scenario, settings), states, controls, should_stop)
 
 
-def _run(problem: Problem, states: np.ndarray | None, controls: np.ndarray | None) -> RefineResult:
+def _run(problem: Problem, states: np.ndarray | None, controls: np.ndarray | None,
+         should_stop: StopCheck | None) -> RefineResult:
     t_start = time.perf_counter()
     cfg = problem.settings
     warm = states is not None
     states, controls = initial_plan(problem, states, controls)
     z = problem.to_z(np.asarray(states, float), np.asarray(controls, float))
-    state = RunState.begin(problem, t_start)
+    state = RunState.begin(problem, t_start, should_stop)
     clear = None  # a warm start's exact plan, clear of every keep-out zone
     if warm:
         check = check_start(state, z)
@@ -50,7 +57,8 @@ def _run(problem: Problem, states: np.ndarray | None, controls: np.ndarray | Non
     if final_only:
         z = problem.to_z(clear.states, clear.controls)
     elif not problem.convex:
-        z = first_iterate(state, z, np.asarray(states, float) if warm else None, refine)
+        coarse_refine = refine if should_stop is None else partial(refine, should_stop=should_stop)
+        z = first_iterate(state, z, np.asarray(states, float) if warm else None, coarse_refine)
     z = state.qp.start(z, initial_pattern(problem, z), state.margin)
     t_setup = time.perf_counter() - t_start
     if final_only:
@@ -59,18 +67,20 @@ def _run(problem: Problem, states: np.ndarray | None, controls: np.ndarray | Non
         status, message, z = scp_loop(state, z)
     candidates = final_phase(state, z, warm) if status != SolverStatus.ERROR else [state.candidate(z)]
     if state.late and status == SolverStatus.CONVERGED:
-        status, message = SolverStatus.TIME_LIMIT, f"final phase stopped after {cfg.time_limit_s} s"
+        status, message = SolverStatus.TIME_LIMIT, f"final phase {state.stop_message()}"
     t_solve = time.perf_counter() - t_start - t_setup
     return _result(state, status, message, candidates, t_start, t_setup, t_solve, warm)
 
 
 def _result(state: RunState, status: SolverStatus, message: str, candidates: list[Candidate], t_start: float,
             t_setup: float, t_solve: float, warm: bool) -> RefineResult:
-    """The result of the best candidate (`best_candidate`); infeasible when even that one is."""
+    """The result of the best candidate (`best_candidate`); infeasible when even that one is, except that a run
+    stopped early keeps status time_limit (the best plan so far, with its violations)."""
     best = best_candidate(candidates)
     metrics = best.metrics
     if status != SolverStatus.ERROR and not metrics.feasible:
-        status = SolverStatus.INFEASIBLE
+        if status != SolverStatus.TIME_LIMIT:
+            status = SolverStatus.INFEASIBLE
         message = "; ".join(
             filter(None, [message, f"no feasible plan found: largest relative violation "
                                    f"{metrics.relative_violations.max():.3g}"])

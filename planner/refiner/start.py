@@ -120,8 +120,8 @@ def first_iterate(state: RunState, z: np.ndarray, states: np.ndarray | None, ref
                                              f"coarse start from {origin}: T={coarse.controls.shape[1]}, "
                                              f"{coarse.iterations} iterations, {coarse.status.value}"))
         return state.problem.to_z(*rollout(state.problem.scenario, u, state.problem.maps))
-    if states is not None:
-        return z  # a warm start is a better point than the collision-free optimum
+    if states is not None or state.past_deadline():
+        return z  # a warm start is a better point than the collision-free optimum; past the deadline, no solve
     return collision_free_optimum(state, z)
 
 
@@ -129,7 +129,7 @@ def collision_free_optimum(state: RunState, z: np.ndarray) -> np.ndarray:
     """The collision-free optimum from z (one loose QP without collision rows), or z when that solve failed:
     lines that cross each other linearize badly."""
     state.qp.setup(z, Pattern.empty(), state.margin)
-    res = state.qp.solve()
+    res = state.solve()
     if res.x is not None and np.all(np.isfinite(res.x)):
         return res.x[: state.problem.lay.n_core]
     return z

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -14,29 +15,44 @@ from planner.refiner.qp import QP
 from planner.refiner.result import Candidate, IterationRecord
 from planner.refiner.vertex import VertexPlan
 
+# The promise of a time limit S: the run returns within max((1 + GRACE_SHARE) S, S + GRACE_MIN_S). Past S no new
+# phase work begins; a repair that can turn the best plan feasible may still run until that promise, and every
+# OSQP solve is bounded by it (OSQP's own time_limit), so one long ADMM solve cannot overrun it.
+GRACE_SHARE = 0.2
+GRACE_MIN_S = 0.1
+OSQP_MIN_TIME_S = 1e-3  # OSQP reads a time_limit of 0 as none: a solve begun at the promise still gets a bound
+
+StopCheck = Callable[[], bool]  # asked between solves: True when the caller wants the run to stop now
+
 
 @dataclass
 class RunState:
     """One run's state. qp: the QP, with its pattern and counts; margin: the relative margin on required
     distances (the final phase widens it for its last repair); deadline: perf_counter time of the time limit;
-    history: one record per solve; coarse_setups, coarse_iterations: what the coarse stage's own runs spent;
-    late: whether the final phase stopped at the deadline."""
+    promise: perf_counter time the run must have returned by (`GRACE_SHARE`); should_stop: the caller's request
+    to stop (checked where the deadline is); history: one record per solve; coarse_setups, coarse_iterations:
+    what the coarse stage's own runs spent; late: whether the final phase stopped at the deadline."""
 
     problem: Problem
     qp: QP
     margin: float
     deadline: float | None
+    promise: float | None = None
+    should_stop: StopCheck | None = None
     history: list[IterationRecord] = field(default_factory=list)
     coarse_setups: int = 0
     coarse_iterations: int = 0
     late: bool = False
 
     @classmethod
-    def begin(cls, problem: Problem, t_start: float) -> RunState:
+    def begin(cls, problem: Problem, t_start: float, should_stop: StopCheck | None = None) -> RunState:
         """The state at the start of a run begun at perf_counter time t_start: the one place it is reset."""
         limit = problem.settings.time_limit_s
-        return cls(problem, QP(problem), problem.settings.pattern.collision_margin,
-                   None if limit is None else t_start + limit)
+        deadline = promise = None
+        if limit is not None:
+            deadline = t_start + limit
+            promise = deadline + max(GRACE_SHARE * limit, GRACE_MIN_S)
+        return cls(problem, QP(problem), problem.settings.pattern.collision_margin, deadline, promise, should_stop)
 
     @property
     def setups(self) -> int:
@@ -47,8 +63,34 @@ class RunState:
         return self.qp.iterations + self.coarse_iterations
 
     def past_deadline(self) -> bool:
-        """Whether the time limit has passed."""
-        return self.deadline is not None and time.perf_counter() > self.deadline
+        """Whether the time limit has passed or the caller asked the run to stop."""
+        if self.deadline is not None and time.perf_counter() > self.deadline:
+            return True
+        return self.stopped()
+
+    def stopped(self) -> bool:
+        """Whether the caller asked the run to stop (`should_stop`)."""
+        return self.should_stop is not None and bool(self.should_stop())
+
+    def past_promise(self) -> bool:
+        """Whether the run must return now: past the time limit's promise, or asked to stop."""
+        if self.promise is not None and time.perf_counter() > self.promise:
+            return True
+        return self.stopped()
+
+    def stop_message(self) -> str:
+        """Why the run stopped early: its time limit, or the caller's request."""
+        if self.deadline is not None and time.perf_counter() > self.deadline:
+            return f"stopped after {self.problem.settings.time_limit_s} s"
+        return "stopped on request"
+
+    def solve(self, until_promise: bool = False):
+        """One OSQP solve (`QP.solve`), bounded by OSQP's own time_limit at the deadline (until_promise: at the
+        promise) when the run has a time limit; unlimited runs solve exactly as `QP.solve` does."""
+        if self.deadline is not None:
+            end = self.promise if until_promise else self.deadline
+            self.qp.update_settings(time_limit=max(end - time.perf_counter(), OSQP_MIN_TIME_S))
+        return self.qp.solve()
 
     def candidate(self, z: np.ndarray) -> Candidate:
         """The finished (and, for a small overlap, repaired) plan of QP iterate z, scored."""
