@@ -334,6 +334,37 @@ def table_container() -> str:
     return _table(["what", "value"], rows) + "\n" + _sources([_source(path, doc)]) + "\n"
 
 
+def table_soak() -> str:
+    path = RESULTS / "soak.json"
+    doc = _load(path)
+    if doc is None:
+        return _missing(path, "`make soak`")
+    p, cfg, faults = doc["plans"], doc["config"], doc["faults"]
+    kills = [f for f in faults if f["kind"] == "worker_kill"]
+    restarts = [f for f in faults if f["kind"] == "restart"]
+    labels = {"accepted": "accepted (202)", "rejected_429": "rejected (429)", "succeeded": "succeeded",
+              "failed": "failed (reasons below)", "cancelled": "cancelled", "failed_without_reason": "failed without a reason",
+              "lost": "lost (accepted, then unknown)", "stuck": "stuck (never ended)"}
+    plans = _table(["plans", "count"], [[label, str(p[key])] for key, label in labels.items()])
+    refused = sum(n for answers in doc["answers"].values() for status, n in answers.items() if not status.isdigit())
+    reasons = [f"- {status} ({n}): {reason or '(no reason)'}" for status in ("failed", "cancelled")
+               for reason, n in p[f"{status}_reasons"].items()]
+    lat = doc["guess_latency"]
+    rows = [[label, str(s["n"]), _g(s["p50_ms"]), _g(s["p90_ms"]), _g(s["p99_ms"]), _g(s["max_ms"])]
+            for label, s in (("whole run", lat["all"]), (f"within {lat['fault_window_s']:g} s after a fault",
+                                                         lat["during_faults"])) if s["n"]]
+    latency = _table(["POST /v1/guess", "count", "p50 ms", "p90 ms", "p99 ms", "max ms"], rows)
+    summary = (f"{cfg['users']} users for {cfg['duration_s']:g} s against {cfg['workers']} workers (queue "
+               f"{cfg['queue_size']}); {len(kills)} worker SIGKILLs ({sum(f['busy'] for f in kills)} of a busy "
+               f"worker), {len(restarts)} restart (SIGTERM, then a new server on the same store"
+               + "".join(f": stopped in {r['stop_s']:g} s, ready again in {r['start_s']:g} s" for r in restarts)
+               + f"); {refused} requests found no server while it restarted; the 429s said Retry-After "
+               f"{_g(doc['retry_after_s']['min'] or 0)}-{_g(doc['retry_after_s']['max'] or 0)} s; accepted plans drained in "
+               f"{doc['drain_s']:g} s after the load.\n\n")
+    why = ("Reasons:\n\n" + "\n".join(reasons) + "\n\n") if reasons else ""
+    return plans + "\n" + why + latency + "\n" + summary + _sources([_source(path, doc)]) + "\n"
+
+
 TABLES: dict[str, Callable[[], str]] = {
     "headline": table_headline,
     "solver": table_solver,
@@ -344,13 +375,14 @@ TABLES: dict[str, Callable[[], str]] = {
     "datagen": table_datagen,
     "loadtest": table_loadtest,
     "container": table_container,
+    "soak": table_soak,
 }
 
 # The tables each document must carry (more may be added anywhere with a marker pair).
 REQUIRED = {
     "README.md": ("headline",),
     "docs/benchmarks.md": ("solver", "hybrid", "service-latency", "service-breakdown", "service-throughput",
-                           "datagen", "loadtest", "container"),
+                           "datagen", "loadtest", "container", "soak"),
 }
 
 

@@ -31,6 +31,9 @@ STATEFUL_STEPS = 6  # calls per stateful scenario: room for create -> read -> ev
 BASE_URL = "http://127.0.0.1"  # the Host a local client sends (the service may refuse other hosts)
 READY_WITHIN_S = 60.0  # bound on the service's start (models, worker processes); never an expected duration
 POLL_S = 0.1
+JOB_TIMEOUT_S = 10.0  # the fuzzed service's largest timeout_s: a blocking solve answers within twice that ...
+MAX_WAIT_S = 2.0  # ... and a long-poll within this, so no call outlasts schemathesis' request timeout
+REQUEST_TIMEOUT_S = 60.0  # bound on one call (a solve queued behind others included); never an expected duration
 FUZZ_SETTINGS = settings(
     max_examples=EXAMPLES,
     deadline=None,  # refinements run in worker processes; their duration is not the property under test
@@ -73,8 +76,9 @@ KNOWN_DEFECTS = tuple(off for off in OFF if off.defect is not None)
 def _config() -> SchemathesisConfig:
     """Schemathesis' configuration, given here rather than discovered (so nothing depends on the working
     directory): every check on, except each entry of OFF on its operations."""
-    blocks = [f"[[operations]]\ninclude-name = {list(off.operations)!r}\nchecks.{off.check}.enabled = false\n"
-              for off in OFF]
+    blocks = [f"request-timeout = {REQUEST_TIMEOUT_S}\n"]
+    blocks += [f"[[operations]]\ninclude-name = {list(off.operations)!r}\nchecks.{off.check}.enabled = false\n"
+               for off in OFF]
     return SchemathesisConfig.from_str("\n".join(blocks).replace("'", '"'))
 
 
@@ -105,7 +109,8 @@ class KeepRunning:
 
 
 # Built at import (cheap: nothing starts until the first call). The store is in memory: nothing outlives it.
-SERVICE = KeepRunning(create_app(Settings(store_path=":memory:", workers=2, queue_size=8, job_timeout_s=60)))
+SERVICE = KeepRunning(create_app(Settings(store_path=":memory:", workers=2, queue_size=8, job_timeout_s=JOB_TIMEOUT_S,
+                                              max_wait_s=MAX_WAIT_S)))
 schema = schemathesis.openapi.from_dict(SERVICE.app.openapi(), config=_config())
 schema.app = SERVICE  # what from_asgi sets; from_asgi itself would start the service at import to read the document
 
