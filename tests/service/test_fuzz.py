@@ -1,5 +1,6 @@
 """Schemathesis against the service in-process (its ASGI integration; no network): every operation of the
-OpenAPI document with every built-in check, in positive and negative generation, then the stateful phase
+OpenAPI document with every built-in check, in positive and negative generation, on a service without an API
+key (the default) and on one with a key (so the authentication checks apply), then the stateful phase
 (call sequences chained by the links schemathesis infers from the document: a created plan's id feeds its
 GET, DELETE, events and plot). The number of examples is bounded so that the suite stays within CI's budget;
 `make fuzz` runs the same tests with more examples (PLANNER_FUZZ_EXAMPLES).
@@ -108,31 +109,42 @@ class KeepRunning:
                 return
 
 
-# Built at import (cheap: nothing starts until the first call). The store is in memory: nothing outlives it.
-SERVICE = KeepRunning(create_app(Settings(store_path=":memory:", workers=2, queue_size=8, job_timeout_s=JOB_TIMEOUT_S,
-                                              max_wait_s=MAX_WAIT_S)))
-schema = schemathesis.openapi.from_dict(SERVICE.app.openapi(), config=_config())
-schema.app = SERVICE  # what from_asgi sets; from_asgi itself would start the service at import to read the document
+def _service(**settings: Any) -> tuple[KeepRunning, Any]:
+    """A service and its document's schemathesis schema. Built at import, which is cheap: nothing starts until
+    the first call. The store is in memory: nothing outlives the module."""
+    svc = KeepRunning(create_app(Settings(store_path=":memory:", workers=2, queue_size=8, job_timeout_s=JOB_TIMEOUT_S,
+                                          max_wait_s=MAX_WAIT_S, **settings)))
+    loaded = schemathesis.openapi.from_dict(svc.app.openapi(), config=_config())
+    loaded.app = svc  # what from_asgi sets; from_asgi itself would start the service at import to read the document
+    return svc, loaded
+
+
+API_KEY = "fuzz-key"
+SERVICE, schema = _service()  # the default: no API key, so the document declares no security
+KEYED, keyed_schema = _service(api_key=API_KEY)  # every /v1 operation declares the key: the auth checks apply
 
 
 @pytest.fixture(scope="module", autouse=True)
 def service():
-    """The service started and ready before the first case, stopped after the last."""
-    with asgi.get_client(SERVICE) as client:
-        deadline = time.monotonic() + READY_WITHIN_S
-        while client.get(f"{BASE_URL}/readyz").status_code != 200 and time.monotonic() < deadline:
-            time.sleep(POLL_S)
+    """The services started and ready before the first case, stopped after the last."""
+    for svc in (SERVICE, KEYED):
+        with asgi.get_client(svc) as client:
+            deadline = time.monotonic() + READY_WITHIN_S
+            while client.get(f"{BASE_URL}/readyz").status_code != 200 and time.monotonic() < deadline:
+                time.sleep(POLL_S)
     yield
-    SERVICE.final = True
-    with asgi.get_client(SERVICE):  # a lifespan to end (the plugin ended the last test's)
-        pass
+    for svc in (SERVICE, KEYED):
+        svc.final = True
+        with asgi.get_client(svc):  # a lifespan to end (the plugin ended the last test's)
+            pass
     asgi.shutdown_lifespans()
 
 
-@schema.parametrize()
+@schemathesis.pytest.parametrize(open=schema, keyed=keyed_schema)
 @FUZZ_SETTINGS
 def test_every_operation_conforms_to_its_document(case):
-    case.call_and_validate(base_url=BASE_URL)
+    headers = {"X-API-Key": API_KEY} if case.operation.schema.app is KEYED else None
+    case.call_and_validate(base_url=BASE_URL, headers=headers)
 
 
 class CallSequences(schema.as_state_machine()):
