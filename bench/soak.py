@@ -77,17 +77,17 @@ class Service:
                     "PLANNER_STORE_PATH": str(workdir / "jobs.sqlite"), "PLANNER_LOG_LEVEL": "warning"}
         self.proc: subprocess.Popen | None = None
         self.url = f"http://{HOST}:{self.port}"
+        self.log = workdir / "service.log"
 
     def start(self) -> float:
         """Start and wait for /readyz; the seconds it took."""
         t0 = time.monotonic()
-        log = open(self.workdir / "service.log", "ab")  # noqa: SIM115 (the child keeps it)
-        self.proc = subprocess.Popen([sys.executable, "-m", "service"], cwd=self.workdir, env=self.env,
-                                     stdout=log, stderr=subprocess.STDOUT)
-        log.close()
+        with open(self.log, "ab") as log:  # the child keeps its own copy of the descriptor
+            self.proc = subprocess.Popen([sys.executable, "-m", "service"], cwd=self.workdir, env=self.env,
+                                         stdout=log, stderr=subprocess.STDOUT)
         while time.monotonic() - t0 < READY_WITHIN_S:
             if self.proc.poll() is not None:
-                raise RuntimeError(f"the service exited with {self.proc.returncode}; see {self.workdir}/service.log")
+                raise RuntimeError(f"the service exited with {self.proc.returncode}:\n{self.log_tail()}")
             try:
                 if httpx.get(f"{self.url}/readyz", timeout=2).status_code == 200:
                     return time.monotonic() - t0
@@ -95,7 +95,10 @@ class Service:
                 pass
             time.sleep(0.2)
         self.stop()
-        raise RuntimeError("the service did not become ready")
+        raise RuntimeError(f"the service did not become ready:\n{self.log_tail()}")
+
+    def log_tail(self, chars: int = 2000) -> str:
+        return self.log.read_text(errors="replace")[-chars:] if self.log.exists() else ""
 
     def stop(self) -> float:
         """SIGTERM and wait (SIGKILL past STOP_WITHIN_S); the seconds it took."""
