@@ -59,6 +59,10 @@ def _run(problem: Problem, states: np.ndarray | None, controls: np.ndarray | Non
     elif not problem.convex:
         coarse_refine = refine if should_stop is None else partial(refine, should_stop=should_stop)
         z = first_iterate(state, z, np.asarray(states, float) if warm else None, coarse_refine)
+        if state.past_deadline():  # no QP setup (a factorization) past the deadline: the start's plan it is
+            t_setup = time.perf_counter() - t_start
+            return _result(state, SolverStatus.TIME_LIMIT, state.stop_message(), [state.candidate(z)], t_start,
+                           t_setup, 0.0, warm)
     z = state.qp.start(z, initial_pattern(problem, z), state.margin)
     t_setup = time.perf_counter() - t_start
     if final_only:
