@@ -5,6 +5,13 @@ lost: on startup, jobs left ``queued`` are run again (from the start `planner.gu
 their stored guess, as for a new plan) and jobs left ``running`` (the service died under them) are marked
 ``failed`` with the reason. On a graceful shutdown running jobs go back to ``queued``.
 
+A job's timeout is a promise kept cooperatively: the refinement gets a time limit inside the timeout, and
+stops there with its best plan; at the timeout the worker is asked to stop, and it is killed only a grace
+period later (`backstop_grace`). A job stopped at its time limit ends ``succeeded`` (solver status
+``time_limit``) when its best plan is feasible, else ``failed`` with that plan and its largest violation.
+Cancelling a running job asks its worker to stop the same way. A job whose worker was gone before it started
+(`WorkerLost`) goes back to the head of the queue for the next worker.
+
 What a worker runs is `refine_job` (default `service.worker.refine_job`); tests inject a deliberately slow
 one, so that no test depends on how long a real refinement takes.
 """
@@ -12,11 +19,15 @@ one, so that no test depends on how long a real refinement takes.
 from __future__ import annotations
 
 import asyncio
+import bisect
 import contextlib
+import itertools
 import logging
 import math
+import statistics
 import time
 import uuid
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -24,26 +35,33 @@ from typing import Any
 
 import numpy as np
 
-from planner import refine_start
+from planner import SolverStatus, refine_start
 from service import jsonio, worker
 from service.core.config import admitted
 from service.core.status import REJECTED, TERMINAL, JobStatus
 from service.guess_adapter import guess_from_document
 from service.metrics import ServiceMetrics
-from service.pool import RefinePool, WorkerDied, WorkerError, WorkerSlot, WorkerTimeout
+from service.pool import RefinePool, WorkerDied, WorkerError, WorkerLost, WorkerSlot, WorkerTimeout
 from service.store import JobStore
 
 log = logging.getLogger("service.jobs")
 
-# Refinement stops itself (solver status time_limit, best iterate kept) at this share of the job
-# timeout; the worker is killed at the timeout itself.
+# Refinement stops itself (solver status time_limit, best plan kept) at this share of the job timeout, so that
+# its answer, returned within the refiner's promise, still arrives by the timeout.
 SOFT_LIMIT_SHARE = 0.75
+# Past its timeout a job that has not answered is killed after max(BACKSTOP_SHARE * timeout, BACKSTOP_MIN_S)
+# more: room for one long solve to end, while a job that ignores the request cannot hold its worker for long.
+BACKSTOP_SHARE = 0.5
+BACKSTOP_MIN_S = 5.0
+MAX_DISPATCHES = 3  # a job whose worker was gone before it started is tried on this many workers at most
 RESTART_REASON = "interrupted by restart: the service stopped while this plan was being refined"
 RETRY_AFTER_MAX_S = 60  # Retry-After never asks a client to wait longer than this
 REFINE_S_PRIOR = 1.0  # the refine-time estimate behind Retry-After before any plan has finished
-REFINE_S_MEMORY = 0.8  # weight of the previous estimate in its moving average
+RECENT_REFINES = 16  # Retry-After uses the median of this many most recent refine times: robust to one outlier
+FIRST, NEXT = 0, 1  # queue priorities: a job that never started goes before new ones
 SWEEP_PERIOD_S = (0.5, 60.0)  # bounds of the TTL sweeper's period (a quarter of the TTL)
 
+TIME_LIMIT = SolverStatus.TIME_LIMIT.value  # the solver status of a refinement stopped early
 Start = tuple[np.ndarray, np.ndarray]  # (states (N, T+1, nx), controls (N, T, nu)) to refine from
 RefineJob = Callable[..., dict[str, Any]]  # (scenario, states, controls, max_iterations, time_limit_s) -> refined
 
@@ -79,6 +97,7 @@ class Job:
     error: str | None = None
     failure: Failure | None = None
     cancel_requested: bool = False
+    dispatches: int = 0  # workers it was handed to
     slot: WorkerSlot | None = None
     done: asyncio.Event = field(default_factory=asyncio.Event)
 
@@ -88,6 +107,11 @@ class Job:
         refine_ms = (end - self.started) * 1e3 if end and self.started else None
         total_ms = self.guess_ms + (end - self.created) * 1e3 if end else None
         return {"guess_ms": self.guess_ms, "queue_ms": queue_ms, "refine_ms": refine_ms, "total_ms": total_ms}
+
+
+def backstop_grace(timeout_s: float) -> float:
+    """How long after its timeout (or a cancel) a job that has not stopped keeps its worker before the kill."""
+    return max(BACKSTOP_SHARE * timeout_s, BACKSTOP_MIN_S)
 
 
 def new_id() -> str:
@@ -118,9 +142,11 @@ class JobManager:
         self.ttl_s = result_ttl_s
         self.refine_job = refine_job
         self._live: dict[str, Job] = {}  # queued or running
-        self._queue: asyncio.Queue[Job] = asyncio.Queue()
+        self._queue: asyncio.PriorityQueue[tuple[int, int, Job]] = asyncio.PriorityQueue()  # (priority, seq, job)
+        self._seq = itertools.count()
         self._tasks: list[asyncio.Task] = []
-        self._refine_s = REFINE_S_PRIOR  # moving average, for Retry-After
+        self._refine_times: deque[float] = deque(maxlen=RECENT_REFINES)  # seconds, for Retry-After
+        self._promised: list[float] = []  # sorted monotonic times rejected clients were told to retry at
         metrics.queue_capacity.set(queue_size)
 
     # ----- admission -----
@@ -133,10 +159,20 @@ class JobManager:
         """Raise QueueFull when queued + running plans reach queue_size."""
         n = len(self._live)
         if n >= self.capacity:
-            workers = max(len(self.pool.slots), 1)
-            retry = math.ceil(self._refine_s * (n - self.capacity + 1) / workers)
             self.metrics.jobs.labels(REJECTED).inc()
-            raise QueueFull(n, self.capacity, min(max(retry, 1), RETRY_AFTER_MAX_S))
+            raise QueueFull(n, self.capacity, self.retry_after())
+
+    def retry_after(self) -> int:
+        """Seconds a rejected client should wait: the queue frees one place per (recent median refine time /
+        workers), and each client told to retry before this one, and not yet due, takes one of those places;
+        so clients rejected together are spread over the backlog's drain instead of all retrying into a 429."""
+        now = time.monotonic()
+        del self._promised[:bisect.bisect_right(self._promised, now)]
+        refine_s = statistics.median(self._refine_times) if self._refine_times else REFINE_S_PRIOR
+        per_place = refine_s / max(len(self.pool.slots), 1)
+        retry = min(max(math.ceil(per_place * (len(self._promised) + 1)), 1), RETRY_AFTER_MAX_S)
+        bisect.insort(self._promised, now + retry)
+        return retry
 
     def submit(self, job: Job, guess_json: bytes | None, scenario_json: bytes) -> dict[str, Any]:
         """Accept a job (call check_capacity first); returns the stored row. Nothing awaits in between."""
@@ -158,9 +194,9 @@ class JobManager:
         self._enqueue(job)
         return row or {}
 
-    def _enqueue(self, job: Job) -> None:
+    def _enqueue(self, job: Job, priority: int = NEXT) -> None:
         self._live[job.id] = job
-        self._queue.put_nowait(job)
+        self._queue.put_nowait((priority, next(self._seq), job))
         self.metrics.jobs.labels(JobStatus.QUEUED).inc()
         self.metrics.queue_depth.set(len(self._live))
 
@@ -223,11 +259,11 @@ class JobManager:
         while True:
             await slot.ready.wait()
             self.metrics.workers_alive.set(self.pool.alive)
-            job = await self._queue.get()
+            _, _, job = await self._queue.get()
             if job.status != JobStatus.QUEUED:  # cancelled while queued
                 continue
             if not slot.alive:  # the slot died between ready and get: give the job to the next free slot
-                self._queue.put_nowait(job)
+                self._queue.put_nowait((FIRST, next(self._seq), job))
                 continue
             try:
                 await self._run(job, slot)
@@ -244,6 +280,7 @@ class JobManager:
         job.status = JobStatus.RUNNING
         job.started = time.time()
         job.slot = slot
+        job.dispatches += 1
         if job.persist:
             self.store.update(job.id, status=JobStatus.RUNNING, timings=jsonio.dumps(job.timings()).decode())
         self.metrics.jobs.labels(JobStatus.RUNNING).inc()
@@ -252,9 +289,11 @@ class JobManager:
         states, controls = job.start if job.start is not None else (None, None)
         try:
             out = await slot.run(self.refine_job, job.scenario, states, controls, int(job.options["max_iterations"]),
-                                 timeout * SOFT_LIMIT_SHARE, timeout=timeout)
+                                 timeout * SOFT_LIMIT_SHARE, timeout=timeout, grace=backstop_grace(timeout))
         except asyncio.CancelledError:
             raise
+        except WorkerLost as exc:
+            self._requeue(job, exc)
         except WorkerTimeout as exc:
             self._finish(job, JobStatus.FAILED, error=str(exc), failure=Failure.TIMEOUT)
         except WorkerDied as exc:
@@ -266,14 +305,41 @@ class JobManager:
             self._finish(job, JobStatus.FAILED, error=f"refinement error: {type(exc).__name__}: {exc}",
                          failure=Failure.ERROR)
         else:
-            elapsed = time.time() - job.started
-            self._refine_s = REFINE_S_MEMORY * self._refine_s + (1 - REFINE_S_MEMORY) * elapsed
-            self.metrics.refine_latency.observe(elapsed)
-            self.metrics.refine_iterations.observe(out["solver"]["iterations"])
-            self._finish(job, JobStatus.SUCCEEDED, refined=jsonio.dumps(out))
+            self._answered(job, out, timeout)
         finally:
             self.metrics.jobs_running.dec()
             job.slot = None
+
+    def _answered(self, job: Job, out: dict[str, Any], timeout: float) -> None:
+        """A worker's answer: succeeded, unless the refinement stopped at its time limit with no feasible plan
+        (then failed with that plan and its violation)."""
+        elapsed = time.time() - job.started
+        self._refine_times.append(elapsed)
+        self.metrics.refine_latency.observe(elapsed)
+        self.metrics.refine_iterations.observe(out["solver"]["iterations"])
+        refined = jsonio.dumps(out)
+        metrics = out["metrics"]
+        if out["solver"]["status"] == TIME_LIMIT and not metrics["feasible"]:
+            worst = max(metrics["relative_violations"].values())
+            self._finish(job, JobStatus.FAILED, refined=refined, failure=Failure.TIMEOUT,
+                         error=f"no feasible plan within the timeout of {timeout:g} s: the best plan's largest "
+                               f"relative violation is {worst:.3g}")
+        else:
+            self._finish(job, JobStatus.SUCCEEDED, refined=refined)
+
+    def _requeue(self, job: Job, exc: WorkerLost) -> None:
+        """A job whose worker was gone before it started: first in the queue again, for the next worker."""
+        if job.status in TERMINAL:
+            return
+        if job.dispatches >= MAX_DISPATCHES:
+            self._finish(job, JobStatus.FAILED, error=f"no worker could start the plan: {exc}", failure=Failure.WORKER)
+            return
+        log.warning("plan %s: %s; queued again", job.id, exc)
+        job.status = JobStatus.QUEUED
+        job.started = None
+        if job.persist:
+            self.store.update(job.id, status=JobStatus.QUEUED)
+        self._queue.put_nowait((FIRST, next(self._seq), job))
 
     def _finish(self, job: Job, status: JobStatus, refined: bytes | None = None, error: str | None = None,
                 failure: Failure | None = None) -> None:
@@ -302,11 +368,12 @@ class JobManager:
         job.done.set()
 
     def cancel(self, job: Job, reason: str = "cancelled by client") -> None:
-        """Cancel a queued or running job; a running job's worker process is stopped."""
+        """Cancel a queued or running job; a running job's worker is asked to stop (and killed only if it has
+        not stopped `backstop_grace` later), so that it stays up for the next job."""
         if job.status in TERMINAL:
             return
         slot = job.slot if job.status == JobStatus.RUNNING else None
         job.cancel_requested = True
         self._finish(job, JobStatus.CANCELLED, error=reason)
         if slot is not None:
-            slot.kill()
+            slot.request_stop(backstop_grace(float(job.options["timeout_s"])))

@@ -5,8 +5,13 @@ by `loop.add_reader` when the answer pipe (read without blocking, frame by frame
 sentinel becomes readable, so it only awaits, it never runs a solve. (Not a `ProcessPoolExecutor`: its
 manager and feeder threads take the GIL from the event loop for every job.)
 
-One process per slot means a job can be stopped (cancel, timeout) by killing exactly its process, and a
-crashed process fails only its own job; the slot then starts a fresh process.
+A job is stopped (cancel, timeout) cooperatively: the slot raises its process's stop flag, which the
+refinement reads where it checks its time limit, and the process answers with its best plan so far and
+stays up, so the pool stays ready. Only a job that has not answered a grace period after it was asked to
+stop has its process killed (a backstop), and a crashed process fails only its own job; the slot then starts
+a fresh process. An idle process that dies is noticed (its exit sentinel is watched) and started again, and
+a job whose process died before acknowledging it is reported as never started (`WorkerLost`), so that it
+can run on another worker.
 """
 
 from __future__ import annotations
@@ -36,8 +41,12 @@ class WorkerDied(RuntimeError):
     """The worker process ended while running the job (crash, out of memory, killed)."""
 
 
+class WorkerLost(WorkerDied):
+    """The worker process ended (or was not ready) before it started the job: the job may run elsewhere."""
+
+
 class WorkerTimeout(TimeoutError):
-    """The job overran its wall-clock timeout; its process was killed."""
+    """The job overran its wall-clock timeout and did not stop when asked; its process was killed."""
 
 
 class WorkerError(RuntimeError):
@@ -132,6 +141,10 @@ class WorkerSlot:
         self._closed = False
         self._started_once = False
         self._watched: tuple[int, ...] = ()
+        self._watcher: object = None  # whose readers those are: a later wait reuses the same fd numbers
+        self._stop: Any = None  # the process's stop flag (a lock-free shared byte: a killed reader holds no lock)
+        self._jobs_sent = 0  # identifies the running job for a delayed backstop kill
+        self._backstop: asyncio.TimerHandle | None = None
 
     # ----- lifecycle -----
 
@@ -151,7 +164,8 @@ class WorkerSlot:
             try:
                 job_r, job_w = self._ctx.Pipe(duplex=False)  # jobs: service -> worker (blocking writes)
                 res_r, res_w = self._ctx.Pipe(duplex=False)  # answers: worker -> service (read by the loop)
-                proc = self._ctx.Process(target=worker.serve, args=(job_r, res_w, self._nice), daemon=True,
+                self._stop = self._ctx.RawValue("b", 0)
+                proc = self._ctx.Process(target=worker.serve, args=(job_r, res_w, self._nice, self._stop), daemon=True,
                                          name=f"planner-worker-{self.index}")
                 with _thread_env():
                     proc.start()
@@ -164,6 +178,7 @@ class WorkerSlot:
                 self.pid = pid
                 self._started_once = True
                 self.ready.set()
+                self._watch_idle()
                 log.info("worker %d up (pid %s)", self.index, pid)
                 return
             except asyncio.CancelledError:
@@ -181,6 +196,7 @@ class WorkerSlot:
         for fd in self._watched:
             loop.remove_reader(fd)
         self._watched = ()
+        self._watcher = None
 
     def _discard(self) -> None:
         self.ready.clear()
@@ -197,6 +213,40 @@ class WorkerSlot:
                 if proc.is_alive():  # is_alive reaps a dead child, so a recycled pid is never killed
                     proc.kill()
                 proc.join(JOIN_S)
+
+    def _watch_idle(self) -> None:
+        """Between jobs, watch the process's exit sentinel: an idle process that dies is started again at once,
+        so that /readyz tells the truth and no job is sent to it."""
+        proc = self._proc
+        if proc is None or self._closed or not self.ready.is_set():
+            return
+        self._unwatch()
+        asyncio.get_running_loop().add_reader(proc.sentinel, self._on_idle_exit)
+        self._watched = (proc.sentinel,)
+
+    def _on_idle_exit(self) -> None:
+        self._unwatch()  # the sentinel stays readable: one restart
+        if self.busy or self._closed:
+            return
+        code = self._proc.exitcode if self._proc is not None else None
+        self.last_error = f"worker process {self.pid} died while idle ({_how(code)}); restarted"
+        log.warning("worker %d: %s", self.index, self.last_error)
+        self.start()
+
+    def request_stop(self, grace_s: float | None = None) -> None:
+        """Ask the running job to stop (its stop flag); with grace_s, kill the process if that job is still
+        running grace_s later (the backstop)."""
+        if self._stop is not None:
+            self._stop.value = 1
+        if grace_s is not None and self.busy and self._backstop is None:
+            job = self._jobs_sent
+            self._backstop = asyncio.get_running_loop().call_later(grace_s, self._backstop_kill, job)
+
+    def _backstop_kill(self, job: int) -> None:
+        self._backstop = None
+        if self.busy and self._jobs_sent == job:
+            log.warning("worker %d: the job did not stop when asked; killing pid %s", self.index, self.pid)
+            self.kill()
 
     def kill(self) -> None:
         """SIGKILL the slot's process (a no-op when it has none or it has ended)."""
@@ -229,7 +279,7 @@ class WorkerSlot:
         fds = (answers.fileno(), proc.sentinel)
 
         def done() -> None:
-            if self._watched == fds:
+            if self._watcher is fut:
                 self._unwatch()
 
         def on_message() -> None:
@@ -260,8 +310,9 @@ class WorkerSlot:
         self._unwatch()
         loop.add_reader(fds[0], on_message)
         loop.add_reader(fds[1], on_exit)
-        self._watched = fds
+        self._watched, self._watcher = fds, fut
         fut.add_done_callback(lambda _: done())
+        on_message()  # a message already buffered by an earlier read wakes no reader
         return fut
 
     def _died(self) -> WorkerDied:
@@ -270,39 +321,77 @@ class WorkerSlot:
         if proc is not None:
             proc.join(EXIT_CODE_WAIT_S)
             code = proc.exitcode
-        how = f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
-        return WorkerDied(f"worker process {self.pid} died while refining ({how})")
+        return WorkerDied(f"worker process {self.pid} died while refining ({_how(code)})")
 
     # ----- running -----
 
-    async def run(self, fn: Callable[..., Any], *args: Any, timeout: float) -> Any:
-        """Run fn(*args) in this slot's process; WorkerTimeout or WorkerDied restart the process."""
+    async def run(self, fn: Callable[..., Any], *args: Any, timeout: float, grace: float = 0.0) -> Any:
+        """Run fn(*args) in this slot's process. At `timeout` the job is asked to stop (`request_stop`); its
+        process is killed if it has not answered `grace` seconds later (WorkerTimeout). WorkerLost: the
+        job never started (the process was gone); WorkerDied: it died during the job. Both restart it."""
         if not self.alive:
-            raise WorkerDied("worker process not ready")
+            raise WorkerLost("worker process not ready")
         self.busy = True
+        self._jobs_sent += 1
+        self._stop.value = 0
         try:
-            try:
-                self._conn.send((fn, args))
-            except (OSError, ValueError) as exc:
-                self.start()
-                raise WorkerDied(f"worker process unavailable ({exc})") from exc
-            try:
-                kind, payload = await asyncio.wait_for(self._receive(), timeout)
-            except TimeoutError as exc:
-                self.kill()
-                self.start()
-                raise WorkerTimeout(f"refinement ran past its timeout of {timeout:g} s; worker stopped") from exc
-            except WorkerDied:
-                self.start()
-                raise
-            except asyncio.CancelledError:  # shutdown: the process is mid-job, do not reuse it
-                self.kill()
-                raise
-            if kind == "error":
-                raise WorkerError(payload)
-            return payload
+            await self._hand_over(fn, args)
+            return await self._answer(timeout, grace)
         finally:
             self.busy = False
+            if self._backstop is not None:
+                self._backstop.cancel()
+                self._backstop = None
+            self._watch_idle()
+
+    async def _hand_over(self, fn: Callable[..., Any], args: tuple) -> None:
+        """Send the job and wait for the process to acknowledge it; WorkerLost when it cannot."""
+        try:
+            self._conn.send((fn, args))
+            kind, _ = await self._receive()
+        except (OSError, ValueError, WorkerDied) as exc:
+            self.start()
+            raise WorkerLost(f"worker process {self.pid} was gone before it started the plan ({exc})") from exc
+        except asyncio.CancelledError:  # shutdown: the process may hold the job, do not reuse it
+            self.kill()
+            raise
+        if kind != "started":
+            self.start()
+            raise WorkerLost(f"unexpected message {kind!r} instead of the job's acknowledgement")
+
+    async def _answer(self, timeout: float, grace: float) -> Any:
+        fut = self._receive()
+        asked = False  # whether the job was asked to stop at its timeout
+        try:
+            try:
+                kind, payload = await asyncio.wait_for(asyncio.shield(fut), timeout)
+            except TimeoutError:
+                asked = True
+                self.request_stop()  # the refinement stops itself at its time limit; this is for jobs that did not
+                kind, payload = await asyncio.wait_for(fut, grace)
+        except TimeoutError as exc:
+            self.kill()
+            self.start()
+            raise WorkerTimeout(f"refinement ran past its timeout of {timeout:g} s and did not stop within "
+                                f"{grace:g} s more; worker stopped") from exc
+        except WorkerDied:
+            self.start()
+            raise
+        except asyncio.CancelledError:  # shutdown: the process is mid-job, do not reuse it
+            fut.cancel()
+            self.kill()
+            raise
+        if kind == "error" and asked:
+            raise WorkerTimeout(f"refinement ran past its timeout of {timeout:g} s and, asked to stop, ended with "
+                                f"an error: {payload}")
+        if kind == "error":
+            raise WorkerError(payload)
+        return payload
+
+
+def _how(code: int | None) -> str:
+    """A process's end, from its exit code."""
+    return f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
 
 
 class RefinePool:

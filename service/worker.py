@@ -12,7 +12,10 @@ import pickle
 import signal
 import threading
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from planner import RefineResult
 
 # Single-threaded numerical libraries in the workers: parallelism comes from the process pool.
 THREAD_ENV = {
@@ -69,17 +72,38 @@ def initialize(nice: int = 0) -> None:
     import planner  # noqa: F401  (import cost paid at warm-up, not by the first job)
 
 
-def serve(jobs: Any, answers: Any, nice: int = 0) -> None:
-    """Worker main loop: announce ("ready", pid) on `answers`, then answer each (fn, args) read from `jobs`
-    with ("ok", result) or ("error", message), until the job pipe closes."""
+_stop_flag: Any = None  # this process's stop flag (`serve`), raised by the service to stop the running job
+
+
+def stop_requested() -> bool:
+    """Whether the service asked the running job to stop (a cancel, or its timeout): jobs check it where they
+    can stop with what they have (the refiner: where it checks its time limit)."""
+    return _stop_flag is not None and bool(_stop_flag.value)
+
+
+def serve(jobs: Any, answers: Any, nice: int = 0, stop_flag: Any = None) -> None:
+    """Worker main loop: announce ("ready", pid) on `answers`, then for each (fn, args) read from `jobs`
+    acknowledge ("started", None) and answer ("ok", result) or ("error", message), until the job pipe
+    closes. stop_flag: a shared byte the service sets to ask the running job to stop (`stop_requested`)."""
+    global _stop_flag
+    _stop_flag = stop_flag
     initialize(nice)
     answers.send(("ready", os.getpid()))
     while True:
         try:
-            fn, args = jobs.recv()
+            job = jobs.recv()
+        except (EOFError, OSError):
+            return
+        except Exception as exc:  # a job that does not unpickle here
+            job = exc
+        try:
+            answers.send(("started", None))
         except (EOFError, OSError):
             return
         try:
+            if isinstance(job, Exception):
+                raise job
+            fn, args = job
             answer = ("ok", fn(*args))
         except Exception as exc:
             answer = ("error", f"{type(exc).__name__}: {exc}")
@@ -100,12 +124,18 @@ def refine_job(
     max_iterations: int,
     time_limit_s: float | None,
 ) -> dict[str, Any]:
-    """Refine `scenario` from (states, controls), or from the refiner's cold start when states is None."""
+    """Refine `scenario` from (states, controls), or from the refiner's cold start when states is None; the
+    refinement stops at time_limit_s or when the service asks (`stop_requested`), with its best plan."""
     from planner import RefinerSettings, refine
     from service.core.config import admitted
 
     sc = admitted(scenario)
-    res = refine(sc, states, controls, RefinerSettings(max_iterations=max_iterations, time_limit_s=time_limit_s))
+    settings = RefinerSettings(max_iterations=max_iterations, time_limit_s=time_limit_s)
+    return refined_answer(refine(sc, states, controls, settings, should_stop=stop_requested))
+
+
+def refined_answer(res: RefineResult) -> dict[str, Any]:
+    """The JSON-ready refined section of a plan: states, controls, metrics and the solver's report."""
     report = res.solver_report()
     solver = {k: report[k] for k in SOLVER_FIELDS}
     solver["message"] = report.get("message", "")
