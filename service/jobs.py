@@ -312,7 +312,9 @@ class JobManager:
 
     def _answered(self, job: Job, out: dict[str, Any], timeout: float) -> None:
         """A worker's answer: succeeded, unless the refinement stopped at its time limit with no feasible plan
-        (then failed with that plan and its violation)."""
+        (then failed with that plan and its violation). A cancelled job's late answer is dropped."""
+        if job.status in TERMINAL:
+            return
         elapsed = time.time() - job.started
         self._refine_times.append(elapsed)
         self.metrics.refine_latency.observe(elapsed)
