@@ -38,7 +38,8 @@ REQUEST_TIMEOUT_S = 60.0  # bound on one call (a solve queued behind others incl
 FUZZ_SETTINGS = settings(
     max_examples=EXAMPLES,
     deadline=None,  # refinements run in worker processes; their duration is not the property under test
-    derandomize=True,  # the same cases on every run of the same code, so CI is reproducible
+    derandomize=True,  # the same cases on every run of the same code, so CI is reproducible ...
+    database=None,  # ... without an example database in the working directory
     suppress_health_check=list(HealthCheck),  # scenario bodies are large and slow to generate by design
 )
 
