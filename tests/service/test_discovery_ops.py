@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+
 import pytest
 
 from planner import FAMILIES, sample
@@ -51,7 +53,12 @@ async def test_health_ready_and_metrics(client):
     assert plan["refined"]["metrics"]["feasible"] is True
     ready = await client.get("/readyz")
     assert ready.status_code == 200 and ready.json()["workers"]["alive"] >= 1
+    for _ in range(300):  # the second worker may still be starting: wait for it (bounded), then compare
+        if (ready := await client.get("/readyz")).json()["workers"]["alive"] == 2:
+            break
+        await asyncio.sleep(0.1)
     doc = ready.json()
+    assert doc["workers"]["alive"] == 2
     assert doc["ready"] is True and doc["models"]["loaded"] is True and doc["models"]["count"] >= 1
     assert doc["queue"]["capacity"] == 8 and len(doc["workers"]["slots"]) == doc["workers"]["total"] == 2
     text = (await client.get("/metrics")).text
