@@ -1,11 +1,14 @@
 """Scenario schema shared by the library, the CLI and the API (pydantic v2).
 
 A scenario is one planning problem: dynamics, time grid, actuation bound, geometry and the
-agents' start and goal states. Validation is strict: every error names the field and the reason.
+agents' start and goal states. Validation is strict: JSON numbers only where numbers are meant (no
+strings, no booleans), every value within the physical and numerical bounds below, and every error names
+the field and the reason.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Annotated, Literal
@@ -15,6 +18,7 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    Strict,
     ValidationError,
     ValidationInfo,
     field_validator,
@@ -24,6 +28,19 @@ from pydantic_core import InitErrorDetails, PydanticCustomError
 
 # CWH mean motion of a 500 km circular orbit, rad/s (the paper's PRO cases).
 DEFAULT_MEAN_MOTION = 0.001131
+
+# Bounds of every number of a scenario, in its own consistent units. The refiner non-dimensionalizes each scenario
+# (positions by its extent, velocities by its speed, controls by the burn that changes that speed in one step), so
+# any unit system works alike; the bounds keep every product it forms of a few of these numbers (u_max*dt^2,
+# squared distances, matrix exponentials) a normal float64, far from its overflow and underflow at 1e+-308.
+MAX_MAGNITUDE = 1e9  # largest |state component|, obstacle coordinate, radius, clearance, dt and u_max: metres or
+#                     kilometres, seconds or hours all fit, and a square of it is still exact to float64's digits
+MIN_POSITIVE = 1e-9  # smallest dt and u_max: the reciprocal of MAX_MAGNITUDE, the same margin on the small side
+MAX_MEAN_MOTION = 1.0  # rad/s: an orbit of 6.3 s; a circular orbit skimming any planet or moon is slower than 2e-3
+MAX_PHASE_PER_STEP = 2 * math.pi  # mean_motion*dt, rad: at most one orbit per step; a longer step skips whole
+#                                     periods of the relative motion, and constraints held at the steps say nothing
+#                                     about them
+STATE_SIZES = (4, 6)  # position then velocity: 2*dim numbers for dim 2 or 3
 
 
 @dataclass(frozen=True)
@@ -37,7 +54,15 @@ class Limits:
 
 DEFAULT_LIMITS = Limits()
 
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+FiniteFloat = Annotated[float, Strict(), Field(allow_inf_nan=False)]  # strict: a JSON integer, never "1" or true
+Coordinate = Annotated[FiniteFloat, Field(ge=-MAX_MAGNITUDE, le=MAX_MAGNITUDE)]
+Length = Annotated[FiniteFloat, Field(ge=0, le=MAX_MAGNITUDE)]
+Scale = Annotated[FiniteFloat, Field(ge=MIN_POSITIVE, le=MAX_MAGNITUDE)]
+# The lengths are checked against the dynamics by the scenario (whose error says how many it expects); the
+# schema declares the range every scenario allows.
+StateVector = Annotated[list[Coordinate], Field(json_schema_extra={"minItems": STATE_SIZES[0], "maxItems": STATE_SIZES[1]})]
+Point = Annotated[list[Coordinate], Field(json_schema_extra={"minItems": STATE_SIZES[0] // 2,
+                                                              "maxItems": STATE_SIZES[1] // 2})]
 
 
 class _Strict(BaseModel):
@@ -59,7 +84,7 @@ class CWH(_Strict):
     """Clohessy-Wiltshire relative motion about a circular orbit; LVLH x radial, y along-track, z normal."""
 
     model: Literal["cwh"] = "cwh"
-    mean_motion: FiniteFloat = Field(DEFAULT_MEAN_MOTION, gt=0, description="rad/s")
+    mean_motion: FiniteFloat = Field(DEFAULT_MEAN_MOTION, gt=0, le=MAX_MEAN_MOTION, description="rad/s")
 
     @property
     def spatial_dim(self) -> int:
@@ -70,13 +95,13 @@ Dynamics = Annotated[DoubleIntegrator | CWH, Field(discriminator="model")]
 
 
 class Agent(_Strict):
-    start: list[FiniteFloat] = Field(description="position then velocity")
-    goal: list[FiniteFloat] = Field(description="position then velocity, to be reached at t = T")
+    start: StateVector = Field(description="position then velocity")
+    goal: StateVector = Field(description="position then velocity, to be reached at t = T")
 
 
 class Obstacle(_Strict):
-    center: list[FiniteFloat]
-    radius: FiniteFloat = Field(ge=0)
+    center: Point
+    radius: Length
 
 
 def _limits(info: ValidationInfo) -> Limits:
@@ -94,11 +119,11 @@ class Scenario(_Strict):
     """One swarm planning problem. Distances must hold at every step t = 0..T."""
 
     dynamics: Dynamics = Field(default_factory=DoubleIntegrator)
-    dt: FiniteFloat = Field(1.0, gt=0, description="seconds per step")
-    horizon: int = Field(10, ge=1, description="number of steps T")
-    u_max: FiniteFloat = Field(0.1, gt=0, description="bound on each acceleration component")
-    agent_radius: FiniteFloat = Field(0.05, ge=0)
-    clearance: FiniteFloat = Field(0.05, ge=0)
+    dt: Scale = Field(1.0, description="seconds per step; for CWH, mean_motion*dt is at most 2*pi (one orbit per step)")
+    horizon: Annotated[int, Strict()] = Field(10, ge=1, description="number of steps T")
+    u_max: Scale = Field(0.1, description="bound on each acceleration component")
+    agent_radius: Length = 0.05
+    clearance: Length = 0.05
     agents: list[Agent] = Field(min_length=1)
     obstacles: list[Obstacle] = Field(default_factory=list)
 
@@ -160,6 +185,10 @@ class Scenario(_Strict):
         for m, obs in enumerate(self.obstacles):
             if len(obs.center) != dim:
                 errors.append(_error(("obstacles", m, "center"), f"expected {dim} numbers, got {len(obs.center)}", obs.center))
+        phase = getattr(self.dynamics, "mean_motion", 0.0) * self.dt
+        if phase > MAX_PHASE_PER_STEP:
+            errors.append(_error(("dt",), f"mean_motion*dt is {phase:.6g} rad per step, more than one orbit "
+                                 f"({MAX_PHASE_PER_STEP:.6g} rad): take a shorter step", self.dt))
         if not errors:
             errors = self._distance_errors()
         if errors:

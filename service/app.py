@@ -20,7 +20,7 @@ from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from planner import FAMILIES, sample
 from service import worker
-from service.api import errors
+from service.api import errors, schemas
 from service.api.routes import ROUTERS
 from service.core.config import Settings
 from service.core.shutdown import Shutdown
@@ -108,6 +108,7 @@ def create_app(settings: Settings | None = None, refine_job: RefineJob = worker.
     app = FastAPIOffline(title="Swarm planner", version="1", description=DESCRIPTION, lifespan=_lifespan,
                          separate_input_output_schemas=False, swagger_ui_parameters=SWAGGER_UI)
     app.state.svc = ServiceState(settings=settings, metrics=metrics, refine_job=refine_job)
+    schemas.install_openapi(app, settings)
     app.state.shutdown = Shutdown()
     app.state.plots = PlotRenderer(settings.plot_renders)
     for router in ROUTERS:

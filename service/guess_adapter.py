@@ -7,6 +7,7 @@ the service is then not ready, and guesses are the straight line.
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -16,10 +17,12 @@ import numpy as np
 
 from planner import Guess, Scenario, evaluate, guess
 from planner.guesses import interpolation, model_infos
+from planner.learning.model import CARD, WEIGHTS
 
 MLP = "mlp"  # Guess.source of a network's guess
 INTERPOLATION = "interpolation"  # Guess.source of the straight-line fallback
 NOT_LOADED = "the guess models did not load; straight-line interpolation"
+log = logging.getLogger("service")
 
 INTERPOLATION_CARD = {
     "name": INTERPOLATION,
@@ -42,11 +45,25 @@ class LoadedModels:
     def count(self) -> int:
         return len(self.cards)
 
+    @property
+    def problem(self) -> str | None:
+        """Why these models cannot serve guesses (the folder is missing, or holds no model), or None."""
+        if self.cards:
+            return None
+        if not Path(self.model_dir).is_dir():
+            return f"the model folder {self.model_dir} does not exist; every guess is the straight line"
+        return (f"the model folder {self.model_dir} holds no model (no <name>/{CARD} beside its {WEIGHTS}); every "
+                "guess is the straight line")
+
 
 def load_models(model_dir: str | Path) -> LoadedModels:
-    """Load the guess models once; raises if the library's loader fails (the service is then not ready)."""
+    """Load the guess models once; raises if the library's loader fails (the service is then not ready). A
+    folder without a model loads as no models, with a warning in the log (the service is then not ready)."""
     cards = [{**asdict(info), "path": str(info.path)} for info in model_infos(model_dir)]
-    return LoadedModels(model_dir=str(model_dir), cards=cards)
+    models = LoadedModels(model_dir=str(Path(model_dir).resolve()), cards=cards)
+    if models.problem:
+        log.warning("%s (PLANNER_MODEL_DIR)", models.problem)
+    return models
 
 
 def make_guess(scenario: Scenario, models: LoadedModels | None) -> Guess:

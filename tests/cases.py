@@ -27,6 +27,17 @@ def scenario_dict(**changes) -> dict:
     return {**base, **changes}
 
 
+def in_length_unit(data: dict, k: float) -> dict:
+    """Scenario JSON data with every length-carrying number (states, centers, radii, clearance, u_max) multiplied
+    by `k`: the same problem in another length unit."""
+    out = {**data, "u_max": data["u_max"] * k, "agent_radius": data["agent_radius"] * k,
+           "clearance": data["clearance"] * k}
+    out["agents"] = [{"start": [v * k for v in a["start"]], "goal": [v * k for v in a["goal"]]} for a in data["agents"]]
+    out["obstacles"] = [{"center": [v * k for v in o["center"]], "radius": o["radius"] * k}
+                        for o in data.get("obstacles", [])]
+    return out
+
+
 def at_rest(*points) -> list[dict]:
     """Agents from and to rest: at_rest((start, goal), ...) with positions of any dimension."""
     return [{"start": [*p, *[0.0] * len(p)], "goal": [*q, *[0.0] * len(q)]} for p, q in points]

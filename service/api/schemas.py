@@ -13,17 +13,40 @@ from contextvars import ContextVar
 from typing import Annotated, Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    Strict,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from planner import Metrics, RefinerSettings, Scenario, SolverStatus
+from planner.scenario import STATE_SIZES
 from service.api.examples import EXAMPLE_CONTROLS, EXAMPLE_SCENARIO, EXAMPLE_STATES
 from service.core.status import JobStatus
 
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
-Array3 = list[list[list[FiniteFloat]]]
+FiniteFloat = Annotated[float, Strict(), Field(allow_inf_nan=False)]  # strict: a JSON number, never "1" or true
+
+
+def _array3(steps: int, sizes: tuple[int, int]) -> Any:
+    """A plan array [agent][step][component] whose schema declares at least one agent, at least `steps` steps and
+    between sizes[0] and sizes[1] components; the request checks the exact shape against the scenario's (its
+    error names the array and both shapes)."""
+    row = Annotated[list[FiniteFloat], Field(json_schema_extra={"minItems": sizes[0], "maxItems": sizes[1]})]
+    agent = Annotated[list[row], Field(json_schema_extra={"minItems": steps})]
+    return Annotated[list[agent], Field(json_schema_extra={"minItems": 1})]
+
+
+States = _array3(2, STATE_SIZES)  # t = 0..T with T >= 1; position then velocity
+Controls = _array3(1, (STATE_SIZES[0] // 2, STATE_SIZES[1] // 2))  # t = 0..T-1; one per axis
 DEFAULT_MAX_ITERATIONS = RefinerSettings().max_iterations
 MAX_ITERATIONS_LIMIT = 1000  # a bound on one request's worker time beyond the job timeout
+MIN_TIMEOUT_S = 1.0  # shortest timeout_s: a stop costs a worker restart, so a client may not ask for one per plan
 
 VALIDATION_CONTEXT: ContextVar[dict[str, Any] | None] = ContextVar("planner_validation_context", default=None)
 
@@ -48,13 +71,15 @@ class _Body(_Request):
 class PlanOptions(_Request):
     """How to refine. Defaults are resolved in the answer."""
 
-    warm_start: bool = Field(True, description="refine from the network's guess (when no model covers the scenario, the "
-                             "refiner's own cold start is used, and the answer's warm_started is false); false: "
-                             "the cold start, for comparison")
-    max_iterations: int = Field(DEFAULT_MAX_ITERATIONS, ge=1, le=MAX_ITERATIONS_LIMIT, description="SCP iterations")
-    timeout_s: float | None = Field(
-        None, gt=0, allow_inf_nan=False,
-        description="wall-clock limit of the refinement (default and maximum: the server's job_timeout_s); "
+    warm_start: Annotated[bool, Strict()] = Field(
+        True, description="refine from the network's guess (when no model covers the scenario, the refiner's own "
+        "cold start is used, and the answer's warm_started is false); false: the cold start, for comparison")
+    max_iterations: Annotated[int, Strict()] = Field(DEFAULT_MAX_ITERATIONS, ge=1, le=MAX_ITERATIONS_LIMIT,
+                                                    description="SCP iterations")
+    timeout_s: FiniteFloat | None = Field(
+        None, ge=MIN_TIMEOUT_S,
+        description=f"wall-clock limit of the refinement, at least {MIN_TIMEOUT_S:g} s (default and maximum: the "
+        "server's job_timeout_s); "
         "the refiner stops itself at 75% of it with its best iterate, the worker is stopped at 100%",
     )
 
@@ -106,8 +131,8 @@ class SolveRequest(PlanRequest):
 class EvaluateRequest(GuessRequest):
     """Any plan for a scenario: states (N, T+1, nx) and controls (N, T, nu)."""
 
-    states: Array3 = Field(description="[agent][t = 0..T][position then velocity]")
-    controls: Array3 = Field(description="[agent][t = 0..T-1][axis]")
+    states: States = Field(description="[agent][t = 0..T][position then velocity]")
+    controls: Controls = Field(description="[agent][t = 0..T-1][axis]")
 
     model_config = ConfigDict(
         extra="forbid",
@@ -219,3 +244,41 @@ class ValidationErrorAnswer(BaseModel):
 
 class ErrorAnswer(BaseModel):
     detail: str
+
+
+# ---------- the OpenAPI document of one service ----------
+
+
+def for_service(doc: dict[str, Any], settings: Any) -> dict[str, Any]:
+    """FastAPI's document, told this service's settings (`service.core.config.Settings`), in place: its size
+    limits and largest timeout as the schema's bounds, and the API-key security only when a key is set (without
+    one, no call needs a key)."""
+    schemas = doc.get("components", {}).get("schemas", {})
+    scenario = schemas.get("Scenario", {}).get("properties", {})
+    bounds = {("horizon", "maximum"): settings.max_horizon, ("agents", "maxItems"): settings.max_agents,
+              ("obstacles", "maxItems"): settings.max_obstacles}
+    for (name, key), value in bounds.items():
+        if name in scenario:
+            scenario[name][key] = value
+    timeout = schemas.get("PlanOptions", {}).get("properties", {}).get("timeout_s", {})
+    for branch in timeout.get("anyOf", []):
+        if branch.get("type") == "number":
+            branch["maximum"] = settings.job_timeout_s
+    if settings.api_key is None:
+        doc.get("components", {}).pop("securitySchemes", None)
+        for item in doc.get("paths", {}).values():
+            for op in item.values():
+                op.pop("security", None)
+    return doc
+
+
+def install_openapi(app: Any, settings: Any) -> None:
+    """Make `app.openapi()` (a FastAPI app; what /openapi.json serves) FastAPI's document `for_service`."""
+    generate = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            for_service(generate(), settings)  # FastAPI keeps the document it generated as app.openapi_schema
+        return app.openapi_schema
+
+    app.openapi = openapi

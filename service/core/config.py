@@ -6,9 +6,10 @@ Each default's reason is in its field's description.
 from __future__ import annotations
 
 import os
+from pathlib import Path
 from typing import Annotated
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from planner import Limits, Scenario
@@ -16,6 +17,16 @@ from planner.guesses import DEFAULT_MODEL_DIR
 
 _DEFAULT_LIMITS = Limits()
 _NO_LIMIT = 2**31 - 1
+APP_NAME = "swarm-planner"  # the service's folder in the user's data directory
+STORE_FILE = "jobs.sqlite"
+
+
+def default_data_dir() -> Path:
+    """The XDG base-directory convention's user data folder for the service: $XDG_DATA_HOME/swarm-planner,
+    else ~/.local/share/swarm-planner; absolute, so it never depends on the directory the service starts in."""
+    base = os.environ.get("XDG_DATA_HOME")
+    root = Path(base) if base and Path(base).is_absolute() else Path.home() / ".local" / "share"
+    return root / APP_NAME
 
 
 def admitted(scenario: dict) -> Scenario:
@@ -39,8 +50,11 @@ class Settings(BaseSettings):
                              "the instant answers of the event loop (0: same as the API)")
     queue_size: int = Field(64, ge=1, description="most plans in flight (queued + running); more answer 429, "
                             "so a burst is refused at once instead of waiting minutes")
-    store_path: str = Field("data/jobs.sqlite", description="SQLite file holding plan jobs and results; beside the "
-                            "service by default, a volume in the container")
+    data_dir: Path = Field(default_factory=default_data_dir, description="folder of the service's own files, created "
+                           "on start: the user's data folder by default, so every run finds the plans of the last")
+    store_path: str = Field("", description="SQLite file holding plan jobs and results (empty: jobs.sqlite in "
+                            "data_dir; a volume in the container); a relative path is taken from where the service "
+                            "starts, and resolved then")
     result_ttl_s: float = Field(3600.0, gt=0, description="finished plans are deleted this long after they end: "
                                 "long enough for a client to fetch them, short enough to bound the store")
     max_agents: int = Field(_DEFAULT_LIMITS.max_agents, ge=1, description="the library's scenario limit (422 beyond)")
@@ -85,6 +99,13 @@ class Settings(BaseSettings):
     @property
     def limits(self) -> Limits:
         return Limits(max_agents=self.max_agents, max_horizon=self.max_horizon, max_obstacles=self.max_obstacles)
+
+    @model_validator(mode="after")
+    def _absolute_store(self) -> Settings:
+        """The store file as an absolute path, so it names one file wherever the service later runs."""
+        if self.store_path != ":memory:":
+            self.store_path = str(Path(self.store_path or self.data_dir / STORE_FILE).expanduser().resolve())
+        return self
 
     @property
     def validation_context(self) -> dict:

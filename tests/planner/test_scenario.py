@@ -140,8 +140,9 @@ def test_unknown_fields_and_models_rejected():
 
 def test_describe_errors_gives_one_dotted_field_and_reason_per_error():
     with pytest.raises(ValidationError) as info:
-        load_scenario(with_(dt=0, u_max=-1))
-    assert describe_errors(info.value) == "dt: Input should be greater than 0; u_max: Input should be greater than 0"
+        load_scenario(with_(horizon=0, clearance=-1))
+    assert describe_errors(info.value) == ("horizon: Input should be greater than or equal to 1; "
+                                           "clearance: Input should be greater than or equal to 0")
 
 
 def test_scenarios_are_immutable():

@@ -159,7 +159,7 @@ async def test_a_job_that_raises_fails_its_plan_with_the_reason_and_the_slot_kee
         done = await finished(c, plan_id)
         assert done["status"] == JobStatus.FAILED and "refinement error: TypeError" in done["error"]
         r = await c.post("/v1/solve", json={"scenario": small()})
-        assert r.status_code == 500 and "TypeError" in r.json()["detail"]
+        assert r.status_code == 422 and "TypeError" in r.json()["detail"][0]["msg"]  # never a 500
         assert (await c.get("/readyz")).json()["workers"]["slots"][0]["restarts"] == 0
 
 

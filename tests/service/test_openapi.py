@@ -6,6 +6,7 @@ import pytest
 
 from planner import FAMILIES, SolverStatus
 from service.app import create_app
+from service.core.config import Settings
 from service.core.status import TERMINAL, JobStatus
 
 pytestmark = pytest.mark.anyio
@@ -59,7 +60,8 @@ def test_statuses_are_enums_with_the_values_the_answers_carry(doc):
     assert {s for s in JobStatus if s.terminal} == TERMINAL == {"succeeded", "failed", "cancelled"}
 
 
-def test_v1_operations_declare_both_api_key_schemes_and_ops_none(doc):
+def test_v1_operations_declare_both_api_key_schemes_and_ops_none():
+    doc = create_app(Settings(api_key="key")).openapi()  # without a key none is declared (test_validation)
     assert set(doc["components"]["securitySchemes"]) == {"APIKeyHeader", "HTTPBearer"}
     for path, item in doc["paths"].items():
         for op in item.values():

@@ -21,14 +21,16 @@ async def healthz() -> Response:
 
 
 def readiness(svc: ServiceState) -> dict[str, Any]:
-    """Ready: the models loaded and at least one worker alive; with the worker slots and the queue."""
-    models_ok = svc.models is not None and svc.models_error is None
+    """Ready: at least one model loaded and at least one worker alive; with the worker slots and the queue.
+    A model folder without a model is not ready: every guess would be the straight line."""
+    error = svc.models_error or (svc.models.problem if svc.models else None)
+    models_ok = svc.models is not None and error is None
     pool = svc.pool
     alive = pool.alive if pool is not None else 0
     return {
         "ready": models_ok and alive > 0,
         "models": {"loaded": models_ok, "source": svc.models.source if svc.models else None,
-                   "count": svc.models.count if svc.models else 0, "error": svc.models_error},
+                   "count": svc.models.count if svc.models else 0, "error": error},
         "workers": {"alive": alive, "total": len(pool.slots) if pool else 0, "slots": pool.describe() if pool else []},
         "queue": {"in_flight": svc.jobs.inflight if svc.jobs else 0, "capacity": svc.settings.queue_size},
     }

@@ -16,17 +16,18 @@ from service.api import examples, schemas
 from service.api.admission import admit, check_capacity, guess_for
 from service.api.deps import State
 from service.api.encoding import JSON, json_response
-from service.api.errors import BODY_ERRORS
+from service.api.errors import BODY_ERRORS, unprocessable
 from service.api.guard import guarded_router
 from service.api.offload import sized
 from service.core.shutdown import SHUTTING_DOWN, Stopping
 from service.core.status import JobStatus
 from service.guess_adapter import guess_document
-from service.jobs import Failure
+from service.jobs import Failure, Job
 
 DEADLINE_FACTOR = 2.0  # a blocking solve waits this multiple of its timeout for queueing and the worker ...
 DEADLINE_SLACK_S = 10.0  # ... and at least this much beyond it
-FAILURE_STATUS = {Failure.TIMEOUT: 504, Failure.WORKER: 503, Failure.SHUTDOWN: 503}  # else 500
+UNAVAILABLE = 503
+FAILURE_STATUS = {Failure.TIMEOUT: 504, Failure.WORKER: UNAVAILABLE, Failure.SHUTDOWN: UNAVAILABLE}
 
 router = guarded_router(tags=["synchronous"])
 
@@ -47,7 +48,9 @@ async def post_guess(
     response_model=schemas.SolveAnswer,
     responses={429: {"model": schemas.ErrorAnswer},
                503: {"model": schemas.ErrorAnswer, "description": "the worker process died"},
-               504: {"model": schemas.ErrorAnswer, "description": "no result within the timeout"}, **BODY_ERRORS},
+               504: {"model": schemas.ErrorAnswer, "description": "no result within the timeout"},
+               **BODY_ERRORS, 422: {"model": schemas.ValidationErrorAnswer, "description": "invalid input (`loc` is "
+                                    "the field path), or the refiner failed on this scenario (the reason)"}},
 )
 async def post_solve(
     svc: State,
@@ -72,9 +75,18 @@ async def post_solve(
         svc.jobs.cancel(job, SHUTTING_DOWN)
         raise HTTPException(503, SHUTTING_DOWN)
     if job.status != JobStatus.SUCCEEDED:
-        raise HTTPException(FAILURE_STATUS.get(job.failure, 500), job.error or job.status)
+        raise _failed(job)
     body = jsonio.dumps({"guess": guess, "refined": jsonio.fragment(job.refined), "timings": job.timings()})
     return Response(body, media_type=JSON)
+
+
+def _failed(job: Job) -> HTTPException:
+    """The answer to a solve that did not succeed, with the reason: the refiner failing on this scenario (a job
+    `failed` on POST /v1/plans) is 422, a timeout 504, a dead worker or a shutdown 503; never a 500."""
+    reason = job.error or str(job.status)
+    if job.failure == Failure.ERROR:
+        return unprocessable(["body", "scenario"], f"the refiner failed on this scenario: {reason}")
+    return HTTPException(FAILURE_STATUS.get(job.failure, UNAVAILABLE), reason)
 
 
 @router.post("/evaluate", summary="Fuel and constraint violations of any plan", response_model=schemas.EvaluateAnswer,
