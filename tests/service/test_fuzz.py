@@ -19,7 +19,7 @@ from typing import Any
 import pytest
 import schemathesis
 from fastapi import FastAPI
-from hypothesis import HealthCheck, settings
+from hypothesis import HealthCheck, Phase, settings
 from schemathesis.checks import CHECKS, load_all_checks
 from schemathesis.config import SchemathesisConfig
 from schemathesis.python import asgi
@@ -154,7 +154,10 @@ class CallSequences(schema.as_state_machine()):
 
 
 def test_call_sequences_conform_to_the_document():
-    CallSequences.run(settings=settings(FUZZ_SETTINGS, stateful_step_count=STATEFUL_STEPS))
+    # Generation only, as schemathesis' own default for state machines: a sequence replayed against a live
+    # service need not take the same turns (a plan may have ended meanwhile), so a failure is reported as
+    # found rather than shrunk by replays that diverge.
+    CallSequences.run(settings=settings(FUZZ_SETTINGS, stateful_step_count=STATEFUL_STEPS, phases=[Phase.generate]))
 
 
 def _known_cases():
