@@ -150,3 +150,10 @@ async def test_the_api_key_is_checked_before_the_body_is_read(tmp_path):
             assert r.status_code == 401, body[:10]
         text = (await c.get("/metrics")).text
         assert 'planner_http_requests_total{method="POST",route="/v1/plans",status="401"} 3.0' in text
+
+
+@pytest.mark.parametrize(("method", "path", "allow"), [("OPTIONS", f"/v1/plans/{'0' * 32}", "GET, DELETE"),
+                                                        ("PUT", "/v1/guess", "POST"), ("POST", "/healthz", "GET")])
+async def test_a_405_names_every_method_of_the_path(client, method, path, allow):
+    r = await client.request(method, path)
+    assert r.status_code == 405 and r.headers["allow"] == allow

@@ -5,9 +5,8 @@ key (the default) and on one with a key (so the authentication checks apply), th
 GET, DELETE, events and plot). The number of examples is bounded so that the suite stays within CI's budget;
 `make fuzz` runs the same tests with more examples (PLANNER_FUZZ_EXAMPLES).
 
-A check is switched off only on the operations listed in OFF, each with its reason. One that fails because
-of an open defect carries the issue's defect number: test_known_defect_still_fails runs it alone on those
-operations as an expected failure, so a fix shows up as an unexpected pass."""
+A check is switched off only on the operations listed in OFF, each with its reason. Requests the fuzzer once
+failed on are in FOUND: test_requests_the_fuzzer_found_now_conform replays each with the check that failed."""
 
 from __future__ import annotations
 
@@ -51,9 +50,9 @@ SCENARIO_BODIES = ("POST /v1/plans", "POST /v1/guess", "POST /v1/solve", "POST /
 
 @dataclass(frozen=True)
 class Off:
-    """A check switched off on some operations: `defect` names the open defect of the issue that makes it fail
-    (then `example`, the request the fuzzer found, replays in test_known_defect_still_fails as an expected
-    failure), or is None for a check whose premise the API does not share (`why` says which)."""
+    """A check and the operations it concerns: in OFF, switched off there because the API does not share its
+    premise (`why` says which); in FOUND, a defect the fuzzer found (`defect`) and the request (`example`)
+    that showed it, replayed with that check."""
 
     check: str
     operations: tuple[str, ...]
@@ -68,11 +67,13 @@ OFF: tuple[Off, ...] = (
     Off("positive_data_acceptance", SCENARIO_BODIES, "a scenario has cross-field rules JSON Schema cannot state "
         "(vector lengths set by the dynamics, starts and goals clear of obstacles, arrays shaped by the horizon); "
         "the 422 names the field, and negative_data_rejection still runs"),
-    Off("allow_header_conformance", ("GET /v1/plans/{plan_id}", "DELETE /v1/plans/{plan_id}"),
-        "a 405's Allow header names the methods of one route of the path (GET), not every route's (GET, DELETE)",
-        defect="new: 405 Allow header", example={"method": "OPTIONS", "path_parameters": {"plan_id": "0" * 32}}),
 )
-KNOWN_DEFECTS = tuple(off for off in OFF if off.defect is not None)
+# Requests the fuzzer once failed on, replayed with the check that failed: each must pass now.
+FOUND: tuple[Off, ...] = (
+    Off("allow_header_conformance", ("GET /v1/plans/{plan_id}", "DELETE /v1/plans/{plan_id}"),
+        "a 405's Allow header named the methods of one route of the path (GET), not every route's (GET, DELETE)",
+        defect="405 Allow header", example={"method": "OPTIONS", "path_parameters": {"plan_id": "0" * 32}}),
+)
 
 
 def _config() -> SchemathesisConfig:
@@ -160,17 +161,16 @@ def test_call_sequences_conform_to_the_document():
     CallSequences.run(settings=settings(FUZZ_SETTINGS, stateful_step_count=STATEFUL_STEPS, phases=[Phase.generate]))
 
 
-def _known_cases():
-    for off in KNOWN_DEFECTS:
-        for label in off.operations:
-            yield pytest.param(off, label, id=f"{off.check}-{label}",
-                               marks=pytest.mark.xfail(reason=f"defect {off.defect}: {off.why}"))
+def _found_cases():
+    for found in FOUND:
+        for label in found.operations:
+            yield pytest.param(found, label, id=f"{found.check}-{label}")
 
 
-@pytest.mark.parametrize(("known", "label"), list(_known_cases()))
-def test_known_defect_still_fails(known: Off, label: str):
-    """The request the fuzzer found, checked by the failing check alone."""
+@pytest.mark.parametrize(("found", "label"), list(_found_cases()))
+def test_requests_the_fuzzer_found_now_conform(found: Off, label: str):
+    """The request the fuzzer found, checked by the check that failed on it."""
     load_all_checks()
     method, path = label.split(" ", 1)
-    case = schema[path][method].Case(**known.example)
-    case.call_and_validate(base_url=BASE_URL, checks=CHECKS.get_by_names([known.check]))
+    case = schema[path][method].Case(**found.example)
+    case.call_and_validate(base_url=BASE_URL, checks=CHECKS.get_by_names([found.check]))
