@@ -6,7 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: serve demo test lint docs bench venv clean container-test loadtest fuzz soak
+.PHONY: serve demo test lint docs bench venv clean container-test loadtest fuzz soak ui-test
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -60,3 +60,8 @@ loadtest: $(STAMP)
 
 clean:
 	rm -rf $(VENV) *.egg-info
+
+# The viewer in a real headless browser: needs Debian's chromium (apt-get install -y chromium); the tests skip
+# without /usr/bin/chromium, and Playwright's click-through skips without the playwright package.
+ui-test: $(STAMP)
+	$(BIN)/python -m pytest tests/service/test_ui.py tests/service/test_ui_browser.py

@@ -124,8 +124,7 @@ def test_the_viewer_files_are_package_data():
     if not pyproject.exists():
         pytest.skip("an installed package: the files served above are the ones it ships")
     package_data = tomllib.loads(pyproject.read_text())["tool"]["setuptools"]["package-data"]
-    if "service" not in package_data:
-        pytest.skip('pyproject.toml declares no package data for service yet: service = ["ui/*"]')
+    assert "service" in package_data, 'pyproject.toml must declare the viewer as package data: service = ["ui/*"]'
     # every viewer file is package data, so `pip install .` (no editable install) serves the page
     shipped = {p for pattern in package_data["service"] for p in UI_FILES.parent.glob(pattern)}
     assert {p for p in UI_FILES.rglob("*") if p.is_file()} <= shipped
