@@ -7,7 +7,6 @@ import dataclasses
 import json
 import sys
 from dataclasses import dataclass
-from enum import StrEnum
 from typing import Any
 
 import numpy as np
@@ -17,23 +16,10 @@ from planner.guesses import Guess
 from planner.metrics import Metrics, Violations
 from planner.refiner.result import SolverStatus
 from planner.scenario import Limits, Scenario, load_scenario
+from planner.status import JobStatus
 
 # The service has validated every scenario it answers with, against its own (configurable) size limits.
 ANSWERED_LIMITS = Limits(max_agents=sys.maxsize, max_horizon=sys.maxsize, max_obstacles=sys.maxsize)
-
-
-class JobStatus(StrEnum):
-    """A plan's life in the service: queued -> running -> succeeded | failed | cancelled."""
-
-    QUEUED = "queued"
-    RUNNING = "running"
-    SUCCEEDED = "succeeded"
-    FAILED = "failed"
-    CANCELLED = "cancelled"
-
-    @property
-    def terminal(self) -> bool:
-        return self in (JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED)
 
 
 @dataclass(frozen=True)

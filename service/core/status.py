@@ -1,24 +1,10 @@
-"""The life of a plan job: one enum, used by the store, the job manager, the routes and the schemas."""
+"""The life of a plan job (`planner.status.JobStatus`, shared with the client) and the one label of the
+service's metrics that is not a job status."""
 
 from __future__ import annotations
 
-from enum import StrEnum
+from planner.status import TERMINAL, UNFINISHED, JobStatus
 
+__all__ = ["REJECTED", "TERMINAL", "UNFINISHED", "JobStatus"]
 
-class JobStatus(StrEnum):
-    """queued -> running -> succeeded | failed | cancelled (a cancelled plan may never have run)."""
-
-    QUEUED = "queued"
-    RUNNING = "running"
-    SUCCEEDED = "succeeded"
-    FAILED = "failed"
-    CANCELLED = "cancelled"
-
-    @property
-    def terminal(self) -> bool:
-        return self in TERMINAL
-
-
-TERMINAL = frozenset({JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED})
-UNFINISHED = frozenset({JobStatus.QUEUED, JobStatus.RUNNING})
 REJECTED = "rejected"  # label of planner_jobs_total for plans refused with 429 (never a job's status)

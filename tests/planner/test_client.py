@@ -291,8 +291,8 @@ def test_planner_submit_errors_are_one_line_and_exit_2(url, tmp_path, capsys, ca
 
 
 def test_the_clients_job_statuses_are_the_services():
-    assert [s.value for s in JobStatus] == [s.value for s in ServiceJobStatus]
-    assert {s for s in JobStatus if s.terminal} == {JobStatus(s.value) for s in ServiceJobStatus if s.terminal}
+    assert JobStatus is ServiceJobStatus  # one enum in the library (planner.status), not a copy per side
+    assert {s for s in JobStatus if s.terminal} == {JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED}
 
 
 def test_the_client_imports_neither_torch_nor_the_service():
