@@ -44,13 +44,9 @@ def _write_json(data: Any, path: str | None) -> None:
 
 
 def _scenario_from(data: Any):
-    from planner.scenario import load_scenario
+    from planner.solving import scenario_of
 
-    if isinstance(data, dict) and "scenario" in data and "agents" not in data:
-        data = data["scenario"]  # accept a plan document too
-    if not isinstance(data, dict):
-        raise CliError("scenario: expected a JSON object")
-    return load_scenario(data)
+    return scenario_of(data)  # a scenario, or a plan document holding one
 
 
 def cmd_sample(args: argparse.Namespace) -> None:
@@ -68,32 +64,19 @@ def _plan_dict(scenario, states, controls, solver: dict | None, extra: dict | No
 
 def cmd_solve(args: argparse.Namespace) -> None:
     from planner.plan import Plan
-    from planner.refiner import RefinerSettings, refine
+    from planner.solving import INITS, solve_plan, summary_line
 
     scenario = _scenario_from(_read_json(args.scenario))
-    states = controls = None
-    source = "interpolation"
-    if args.init == "mlp":
-        from planner.guesses import guess, refine_start
-
-        g = guess(scenario, model_dir=args.models)
-        source = g.source
-        states, controls = refine_start(g) or (None, None)
-    elif args.init != "interpolation":
+    start = None
+    if args.init not in INITS:
         init = Plan.from_dict(_read_json(args.init))
         if init.scenario.n_agents != scenario.n_agents or init.scenario.horizon != scenario.horizon:
             raise CliError(f"{args.init}: plan has a different agent count or horizon than the scenario")
-        states, controls, source = init.states, init.controls, args.init
-    settings = RefinerSettings(max_iterations=args.max_iterations, time_limit_s=args.timeout)
-    result = refine(scenario, states, controls, settings)
-    report = result.solver_report() | {"init": source}
-    _write_json(_plan_dict(scenario, result.states, result.controls, report), args.output)
-    m = result.metrics
-    print(
-        f"{result.status.value}: fuel {m.fuel:.6g}, feasible {m.feasible}, {result.iterations} SCP iterations, "
-        f"{result.osqp_iterations} OSQP iterations, {result.timings['total_s'] * 1e3:.1f} ms",
-        file=sys.stderr,
-    )
+        start = (init.states, init.controls, args.init)
+    doc, result = solve_plan(scenario, args.init, start=start, models=args.models,
+                             max_iterations=args.max_iterations, time_limit_s=args.timeout)
+    _write_json(doc, args.output)
+    print(summary_line(result), file=sys.stderr)
 
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
