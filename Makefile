@@ -1,5 +1,5 @@
 # Two entry points (see README): `make serve` runs the service, `make test` runs the test suite.
-# Each creates or refreshes the virtualenv in .venv from pyproject.toml, with every extra (dev, train, load);
+# Each creates or refreshes the virtualenv in .venv from pyproject.toml, with every extra (dev, train, load, batch);
 # serving alone needs none of them (`pip install .`).
 PYTHON ?= python3.11
 VENV := .venv
@@ -11,7 +11,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[dev,train,load]'
+	$(BIN)/python -m pip install -q -e '.[dev,train,load,batch]'
 	touch $(STAMP)
 
 venv: $(STAMP)

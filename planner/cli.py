@@ -1,4 +1,4 @@
-"""Command line: `planner sample|solve|evaluate|plot|demo|serve|submit|datagen|train|sweep|report`.
+"""Command line: `planner sample|solve|batch|evaluate|plot|demo|serve|submit|datagen|train|sweep|report`.
 
 Conventions: `-` means stdin/stdout; bad input prints one line `error: ...` and exits with status 2.
 """
@@ -158,6 +158,48 @@ def cmd_submit(args: argparse.Namespace) -> None:
               f"`GET {args.url.rstrip('/')}/v1/plans/{plan.id}` for the refined plan", file=sys.stderr)
 
 
+def _positive(kind):
+    def parse(text: str):
+        value = kind(text)
+        if not value > 0:
+            raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
+        return value
+
+    return parse
+
+
+def cmd_batch(args: argparse.Namespace) -> None:
+    import dataclasses
+
+    try:
+        from planner.batch.cluster import ClusterUnavailable, connect
+        from planner.batch.plans import SolveOptions, plan_batch, scenario_items
+    except ImportError as exc:
+        raise CliError(f"planner batch needs the batch extra (pip install 'swarm-planner[batch]'): {exc}") from exc
+    from planner.scenario import DEFAULT_LIMITS
+
+    scenarios, plans = Path(args.scenarios), Path(args.output)
+    if not scenarios.is_dir():
+        raise CliError(f"{args.scenarios}: not a directory")
+    if plans.exists() and not plans.is_dir() or plans.resolve() == scenarios.resolve():
+        raise CliError(f"-o {args.output}: expected a directory of its own for the plans")
+    if args.address and (args.workers or args.threads_per_worker):
+        raise CliError("--workers and --threads-per-worker size the local cluster; --address brings its own workers")
+    sizes = {k: v for k, v in (("max_agents", args.max_agents), ("max_horizon", args.max_horizon)) if v is not None}
+    options = SolveOptions(init=args.init, models=args.models, max_iterations=args.max_iterations,
+                           time_limit_s=args.timeout, limits=dataclasses.replace(DEFAULT_LIMITS, **sizes))
+    items, unreadable = scenario_items(scenarios)
+    try:
+        with connect(args.address, args.workers, args.threads_per_worker or 1) as client:
+            summary = plan_batch(client, items, plans, options, failed=unreadable, force=args.force,
+                                 progress=not args.no_progress)
+    except ClusterUnavailable as exc:
+        raise CliError(str(exc)) from exc
+    print(f"batch: {summary.line()}; plans in {plans}", file=sys.stderr)
+    if summary.failed:
+        raise SystemExit(1)
+
+
 def _delegate(module: str, function: str = "main"):
     """Subcommands of the learning pipeline parse their own arguments (see `planner COMMAND --help`)."""
 
@@ -191,6 +233,22 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--timeout", type=float, default=None, help="seconds")
     s.add_argument("-o", "--output", default="-")
     s.set_defaults(func=cmd_solve)
+
+    s = sub.add_parser("batch", help="refine every scenario of a folder on a Dask cluster (resumable)")
+    s.add_argument("scenarios", metavar="SCENARIOS_DIR", help="*.json: scenarios, plan documents, or lists of scenarios")
+    s.add_argument("-o", "--output", required=True, metavar="PLANS_DIR", help="<name>.json as `planner solve` writes")
+    s.add_argument("--address", default=None, help="an existing Dask scheduler, tcp://host:port (default: a local cluster)")
+    s.add_argument("--workers", type=_positive(int), default=None, help="local worker processes (default: one per core)")
+    s.add_argument("--threads-per-worker", type=_positive(int), default=None, help="local threads per worker (default 1)")
+    s.add_argument("--init", choices=("interpolation", "mlp"), default="interpolation")
+    s.add_argument("--models", default=None, help="model directory for --init mlp (default: the shipped models)")
+    s.add_argument("--max-iterations", type=_positive(int), default=40)
+    s.add_argument("--timeout", type=_positive(float), default=None, help="seconds per refinement")
+    s.add_argument("--max-agents", type=_positive(int), default=None, help="largest swarm accepted (default: the library's)")
+    s.add_argument("--max-horizon", type=_positive(int), default=None, help="longest horizon accepted (default: the library's)")
+    s.add_argument("--force", action="store_true", help="redo scenarios whose plan exists (default: skip them)")
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_batch)
 
     s = sub.add_parser("evaluate", help="metrics of a plan")
     s.add_argument("plan")
