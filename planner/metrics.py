@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from planner.dynamics import discrete
+from planner.proximity import min_pair_distance
 from planner.scenario import Scenario
 
 FEASIBILITY_TOL = 1e-6
@@ -86,7 +87,7 @@ def evaluate(scenario: Scenario, states: np.ndarray, controls: np.ndarray, tol: 
     min_agent = None
     collision = 0.0
     if scenario.n_agents > 1:
-        min_agent = float(pair_distances(pos).min())
+        min_agent = min_pair_distance(pos)
         collision = max(scenario.agent_separation - min_agent, 0.0)
     min_obs = None
     obstacle = rel_obstacle = 0.0

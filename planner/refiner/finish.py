@@ -10,9 +10,12 @@ apart by the minimum-norm control change that keeps every x(T).
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
 
 from planner.dynamics import HorizonMaps, horizon_maps
 from planner.metrics import state_scale
+from planner.proximity import near_pairs
 from planner.refiner.result import Candidate
 from planner.scenario import Scenario
 
@@ -65,11 +68,9 @@ def _overlaps(scenario: Scenario, states: np.ndarray, target: float) -> list:
     pos = states[:, :, : s.dim]
     rows = []
     if s.n_agents > 1:
-        iu, ju = np.triu_indices(s.n_agents, 1)
-        diff = pos[iu] - pos[ju]  # (P, T+1, dim)
-        dist = np.linalg.norm(diff, axis=-1)
-        for p, t in zip(*np.nonzero(dist < s.agent_separation * target), strict=True):
-            rows.append((iu[p], ju[p], t, diff[p, t] / dist[p, t], s.agent_separation * target - dist[p, t]))
+        need = s.agent_separation * target
+        for i, j, t, dist in zip(*near_pairs(pos, need), strict=True):
+            rows.append((i, j, t, (pos[i, t] - pos[j, t]) / dist, need - dist))
     for m in range(s.n_obstacles):
         diff = pos - s.obstacle_centers[m]  # (N, T+1, dim)
         dist = np.linalg.norm(diff, axis=-1)
@@ -84,14 +85,38 @@ def repair(scenario: Scenario, states: np.ndarray, controls: np.ndarray, maps: H
     agent-obstacle, any step) closer than required apart along its normal, to first order, while keeping
     every x(T) and every saturated burn; the plan (states, controls) rolled out. The overlaps come from ADMM
     residuals, small against the distance, so the first-order move is exact to far below the feasibility
-    tolerance. None when nothing overlaps, when too much does, or when the change would push a control past
-    u_max."""
+    tolerance. Agents linked by overlaps form clusters whose changes are independent: each is one small
+    least-squares solve. None when nothing overlaps, when too much does, or when the change would push a
+    control past u_max."""
     s = scenario
     maps = horizon_maps(s) if maps is None else maps
-    dim, nx, n_u = s.dim, s.nx, s.horizon * s.nu
     rows = _overlaps(s, states, 1 + REPAIR_OVERSHOOT)
-    if not rows or len(rows) > REPAIR_MAX_ROWS * s.n_agents * nx:
+    if not rows or len(rows) > REPAIR_MAX_ROWS * s.n_agents * s.nx:
         return None
+    u = controls.reshape(s.n_agents, -1).copy()
+    for cluster_rows in _clusters(s.n_agents, rows):
+        _repair_cluster(s, maps, cluster_rows, u)
+    if np.abs(u).max() > s.u_max:
+        return None
+    return rollout(s, u, maps)
+
+
+def _clusters(n_agents: int, rows: list) -> list[list]:
+    """The overlap rows grouped by the connected components of the agents they link, in order of each
+    component's first agent."""
+    first = np.array([r[0] for r in rows])
+    second = np.array([r[1] if r[1] >= 0 else r[0] for r in rows])
+    graph = sp.coo_matrix((np.ones(len(rows)), (first, second)), shape=(n_agents, n_agents))
+    _, label = connected_components(graph, directed=False)
+    groups: dict[int, list] = {}
+    for row, component in zip(rows, label[first], strict=True):
+        groups.setdefault(int(component), []).append(row)
+    return list(groups.values())
+
+
+def _repair_cluster(s: Scenario, maps: HorizonMaps, rows: list, u: np.ndarray) -> None:
+    """`repair`'s least-squares change for one cluster's overlap rows, added to controls u (N, T*nu) in place."""
+    dim, nx, n_u = s.dim, s.nx, s.horizon * s.nu
     agents = sorted({r[0] for r in rows} | {r[1] for r in rows if r[1] >= 0})
     col = {a: k * n_u for k, a in enumerate(agents)}
     m = np.zeros((len(rows) + len(agents) * nx, len(agents) * n_u))
@@ -102,16 +127,12 @@ def repair(scenario: Scenario, states: np.ndarray, controls: np.ndarray, maps: H
         if j >= 0:
             m[k, col[j] : col[j] + n_u] -= move
         rhs[k] = need
-    u = controls.reshape(s.n_agents, -1).copy()
     for k, a in enumerate(agents):
         m[len(rows) + k * nx : len(rows) + (k + 1) * nx, col[a] : col[a] + n_u] = maps.g  # x(T) stays
         m[:, col[a] : col[a] + n_u][:, np.abs(u[a]) >= s.u_max * (1 - SATURATED)] = 0.0  # saturated burns stay
     delta, *_ = np.linalg.lstsq(m, rhs, rcond=None)
     for a in agents:
         u[a] += delta[col[a] : col[a] + n_u]
-    if np.abs(u).max() > s.u_max:
-        return None
-    return rollout(s, u, maps)
 
 
 def finished_candidate(scenario: Scenario, controls: np.ndarray, repair_limit: float,

@@ -14,6 +14,7 @@ from functools import cached_property
 
 import numpy as np
 
+from planner.proximity import near_pairs
 from planner.refiner.problem import Problem
 
 GROW_TRIGGER = 0.5  # a pair outside the pattern forces a new setup within this share of the candidate buffer
@@ -70,10 +71,8 @@ def close_pairs(problem: Problem, z: np.ndarray, factor: float) -> tuple[set, se
     pairs, obs = set(), set()
     n = problem.lay.n
     if n > 1:
-        iu, ju = np.triu_indices(n, 1)
-        dist = np.linalg.norm(pos[iu] - pos[ju], axis=-1)[:, 1:-1]  # (P, T-1)
-        p_idx, t_idx = np.nonzero(dist < factor * problem.d_agent)
-        pairs = {(int(iu[p]), int(ju[p]), int(t + 1)) for p, t in zip(p_idx, t_idx, strict=True)}
+        i, j, t, _ = near_pairs(pos[:, 1:-1], factor * problem.d_agent)
+        pairs = set(zip(i.tolist(), j.tolist(), (t + 1).tolist(), strict=True))
     if problem.scenario.n_obstacles:
         diff = pos[:, None, 1:-1] - problem.obs_c[None, :, None, :]
         dist = np.linalg.norm(diff, axis=-1)  # (N, M, T-1)

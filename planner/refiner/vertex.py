@@ -20,7 +20,8 @@ from typing import NamedTuple
 import numpy as np
 
 from planner.dynamics import HorizonMaps, horizon_maps
-from planner.metrics import obstacle_distances, pair_distances, state_scale
+from planner.metrics import obstacle_distances, state_scale
+from planner.proximity import min_pair_distance
 from planner.refiner.finish import rollout
 from planner.refiner.settings import RefinerSettings, VertexSettings
 from planner.scenario import Scenario
@@ -87,7 +88,7 @@ class VertexSearch:
         no two agents nearly touch (a pair that may bind couples two agents' LPs by its multiplier)."""
         if self.scenario.n_agents == 1:
             return True
-        return bool(pair_distances(pos).min() >= self.d_agent * (1 + self.settings.near))
+        return bool(min_pair_distance(pos) >= self.d_agent * (1 + self.settings.near))
 
     def search(self, states: np.ndarray, controls: np.ndarray, margin: float
                ) -> tuple[np.ndarray | None, bool, bool]:
