@@ -4,7 +4,7 @@ The public API, in the order of a plan's life:
 
     from planner import Scenario, sample, guess, refine_start, refine, RefinerSettings, evaluate
 
-    scenario = sample("di2d-10", seed=0)          # or Scenario.model_validate(json_dict)
+    scenario = sample("di2d-10", seed=0)          # or sample_swarm("swarm-2d", 500, seed=0), load_scenario(json)
     g = guess(scenario)                           # the network's instant plan (or the straight line)
     start = refine_start(g) or (None, None)       # refine from a network's guess, else the cold start
     result = refine(scenario, *start, RefinerSettings(time_limit_s=5.0))
@@ -18,6 +18,7 @@ from planner.guesses import Guess, guess, refine_start
 from planner.metrics import Metrics, evaluate
 from planner.refiner import IterationRecord, RefineResult, RefinerSettings, SolverStatus, refine
 from planner.scenario import Limits, Scenario, load_scenario
+from planner.swarms import SWARM_FAMILIES, sample_swarm
 
 __all__ = [
     "FAMILIES",
@@ -27,6 +28,7 @@ __all__ = [
     "Metrics",
     "RefineResult",
     "RefinerSettings",
+    "SWARM_FAMILIES",
     "Scenario",
     "SolverStatus",
     "evaluate",
@@ -35,4 +37,5 @@ __all__ = [
     "refine",
     "refine_start",
     "sample",
+    "sample_swarm",
 ]

@@ -14,10 +14,12 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from planner.scenario import describe_errors
+from planner.scenario import Limits, describe_errors
 
 DEFAULT_URL = "http://127.0.0.1:8000"  # where `planner serve` listens by default
 API_KEY_VARIABLE = "PLANNER_API_KEY"  # the service's own variable, so a key need not appear on the command line
+# PLAN_LIMITS_NOTE: `evaluate` and `plot` read plan documents without size limits: a plan holds every agent's
+# trajectory already, so its size was accepted where it was solved (e.g. `planner solve --max-agents N`).
 
 
 class CliError(Exception):
@@ -43,17 +45,82 @@ def _write_json(data: Any, path: str | None) -> None:
         Path(path).write_text(text + "\n")
 
 
-def _scenario_from(data: Any):
+def _scenario_from(data: Any, limits):
     from planner.solving import scenario_of
 
-    return scenario_of(data)  # a scenario, or a plan document holding one
+    return scenario_of(data, limits)  # a scenario, or a plan document holding one
+
+
+def _whole(text: str, flag: str, minimum: int) -> int:
+    """The whole number `text` of option `flag`, at least `minimum`; else a CliError (one line)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise CliError(f"{flag}: expected a whole number, got {text!r}") from None
+    if value < minimum:
+        raise CliError(f"{flag}: expected at least {minimum}, got {value}")
+    return value
+
+
+LIMIT_OPTIONS = {"max_agents": ("agents", 1), "max_horizon": ("steps T", 1), "max_obstacles": ("obstacles", 0)}
+# Limits' fields as --max-* options: what each counts, and its least value
+
+
+def _add_limit_arguments(s: argparse.ArgumentParser) -> None:
+    from planner.scenario import DEFAULT_LIMITS
+
+    for name, (what, minimum) in LIMIT_OPTIONS.items():
+        s.add_argument("--" + name.replace("_", "-"), default=None, metavar="N",
+                       help=f"most {what} a scenario may have, N >= {minimum} (default: the library's "
+                       f"{getattr(DEFAULT_LIMITS, name)})")
+
+
+def _limits(args: argparse.Namespace):
+    """The size limits of the command's --max-* options, the library's where one is not given."""
+    import dataclasses
+
+    from planner.scenario import DEFAULT_LIMITS
+
+    given = {name: _whole(getattr(args, name), "--" + name.replace("_", "-"), minimum)
+             for name, (_, minimum) in LIMIT_OPTIONS.items() if getattr(args, name) is not None}
+    return dataclasses.replace(DEFAULT_LIMITS, **given)
+
+
+SAMPLE_HELP = """Sample scenarios of a family, seeded: the same family, size and seed give the same scenario.
+
+The paper's families (fixed size):
+  di2d-1    one 2-D double integrator corner to corner past an obstacle (III.A)
+  di2d-10   ten 2-D double integrators from random starts to a circle (III.B)
+  pro-1     one deputy, PRO to PRO over one orbit, CWH (III.C)
+  pro-10    ten deputies, PRO to PRO (III.D)
+Families of any size (--agents N), at the paper's densities, placed one agent at a time:
+  swarm-2d  2-D double integrator, rest to rest, random starts and goals pairwise clear (0.15) in a square of
+            side sqrt(N/10), u_max 0.1 sqrt(N/10), T=10, dt=1
+  swarm-3d  the same in 3-D: a cube of side (N/10)^(1/3), u_max 0.1 times the side
+  pro       pro-10 with semi-major axes in [25, 75] sqrt(N/10) m
+
+Solve a scenario of more than the library's limits with `planner solve --max-agents N` (and --max-horizon)."""
 
 
 def cmd_sample(args: argparse.Namespace) -> None:
-    from planner.families import sample
+    from planner.families import FAMILIES, sample
+    from planner.swarms import SWARM_FAMILIES, sample_swarm
 
-    scenarios = [sample(args.family, args.seed + k).model_dump(mode="json") for k in range(args.count)]
-    _write_json(scenarios[0] if args.count == 1 else scenarios, args.output)
+    count = _whole(args.count, "--count", 1)
+    if args.family in SWARM_FAMILIES:
+        if args.agents is None:
+            raise CliError(f"--agents: {args.family} is sized by --agents N; give the number of agents")
+        n = _whole(args.agents, "--agents", 1)
+        scenarios = [sample_swarm(args.family, n, args.seed + k) for k in range(count)]
+    elif args.family in FAMILIES:
+        if args.agents is not None:
+            raise CliError(f"--agents: {args.family} is one of the paper's fixed-size families; "
+                           f"those sized by --agents are {', '.join(SWARM_FAMILIES)}")
+        scenarios = [sample(args.family, args.seed + k) for k in range(count)]
+    else:
+        raise CliError(f"family: unknown {args.family!r}; choose one of {', '.join([*FAMILIES, *SWARM_FAMILIES])}")
+    docs = [s.model_dump(mode="json") for s in scenarios]
+    _write_json(docs[0] if count == 1 else docs, args.output)
 
 
 def _plan_dict(scenario, states, controls, solver: dict | None, extra: dict | None = None) -> dict:
@@ -66,10 +133,11 @@ def cmd_solve(args: argparse.Namespace) -> None:
     from planner.plan import Plan
     from planner.solving import INITS, solve_plan, summary_line
 
-    scenario = _scenario_from(_read_json(args.scenario))
+    limits = _limits(args)
+    scenario = _scenario_from(_read_json(args.scenario), limits)
     start = None
     if args.init not in INITS:
-        init = Plan.from_dict(_read_json(args.init))
+        init = Plan.from_dict(_read_json(args.init), limits)
         if init.scenario.n_agents != scenario.n_agents or init.scenario.horizon != scenario.horizon:
             raise CliError(f"{args.init}: plan has a different agent count or horizon than the scenario")
         start = (init.states, init.controls, args.init)
@@ -82,7 +150,7 @@ def cmd_solve(args: argparse.Namespace) -> None:
 def cmd_evaluate(args: argparse.Namespace) -> None:
     from planner.plan import Plan
 
-    plan = Plan.from_dict(_read_json(args.plan))
+    plan = Plan.from_dict(_read_json(args.plan), Limits.unlimited())  # see PLAN_LIMITS_NOTE
     from planner.metrics import evaluate
 
     _write_json(evaluate(plan.scenario, plan.states, plan.controls).to_dict(), args.output)
@@ -92,7 +160,7 @@ def cmd_plot(args: argparse.Namespace) -> None:
     from planner.plan import Plan
     from planner.plotting import save_plan_png
 
-    plan = Plan.from_dict(_read_json(args.plan))
+    plan = Plan.from_dict(_read_json(args.plan), Limits.unlimited())  # see PLAN_LIMITS_NOTE
     save_plan_png(args.output, plan.scenario, plan.states, title=Path(args.plan).name if args.plan != "-" else "")
     print(f"wrote {args.output}", file=sys.stderr)
 
@@ -158,25 +226,26 @@ def cmd_submit(args: argparse.Namespace) -> None:
               f"`GET {args.url.rstrip('/')}/v1/plans/{plan.id}` for the refined plan", file=sys.stderr)
 
 
-def _positive(kind):
-    def parse(text: str):
-        value = kind(text)
-        if not value > 0:
-            raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
-        return value
-
-    return parse
+def _seconds(text: str | None, flag: str) -> float | None:
+    """The positive number of seconds `text` of option `flag` (None stays None); else a CliError (one line)."""
+    if text is None:
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise CliError(f"{flag}: expected seconds, got {text!r}") from None
+    if not value > 0:  # also refuses nan
+        raise CliError(f"{flag}: expected seconds > 0, got {text}")
+    return value
 
 
 def cmd_batch(args: argparse.Namespace) -> None:
-    import dataclasses
-
     try:
         from planner.batch.cluster import ClusterUnavailable, connect
         from planner.batch.plans import SolveOptions, plan_batch, scenario_items
     except ImportError as exc:
         raise CliError(f"planner batch needs the batch extra (pip install 'swarm-planner[batch]'): {exc}") from exc
-    from planner.scenario import DEFAULT_LIMITS
+    from planner.solving import INITS
 
     scenarios, plans = Path(args.scenarios), Path(args.output)
     if not scenarios.is_dir():
@@ -185,12 +254,16 @@ def cmd_batch(args: argparse.Namespace) -> None:
         raise CliError(f"-o {args.output}: expected a directory of its own for the plans")
     if args.address and (args.workers or args.threads_per_worker):
         raise CliError("--workers and --threads-per-worker size the local cluster; --address brings its own workers")
-    sizes = {k: v for k, v in (("max_agents", args.max_agents), ("max_horizon", args.max_horizon)) if v is not None}
-    options = SolveOptions(init=args.init, models=args.models, max_iterations=args.max_iterations,
-                           time_limit_s=args.timeout, limits=dataclasses.replace(DEFAULT_LIMITS, **sizes))
+    if args.init not in INITS:
+        raise CliError(f"--init: expected one of {', '.join(INITS)}, got {args.init!r}")
+    workers = None if args.workers is None else _whole(args.workers, "--workers", 1)
+    threads = _whole(args.threads_per_worker or "1", "--threads-per-worker", 1)
+    options = SolveOptions(init=args.init, models=args.models, limits=_limits(args),
+                           max_iterations=_whole(args.max_iterations, "--max-iterations", 1),
+                           time_limit_s=_seconds(args.timeout, "--timeout"))
     items, unreadable = scenario_items(scenarios)
     try:
-        with connect(args.address, args.workers, args.threads_per_worker or 1) as client:
+        with connect(args.address, workers, threads) as client:
             summary = plan_batch(client, items, plans, options, failed=unreadable, force=args.force,
                                  progress=not args.no_progress)
     except ClusterUnavailable as exc:
@@ -218,10 +291,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="planner", description="Hybrid warm-start planner for spacecraft swarms")
     sub = p.add_subparsers(dest="command", required=True)
 
-    s = sub.add_parser("sample", help="sample a scenario of a family")
-    s.add_argument("family")
+    s = sub.add_parser("sample", help="sample a scenario of a family", description=SAMPLE_HELP,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    s.add_argument("family", help="di2d-1, di2d-10, pro-1, pro-10 (the paper's); swarm-2d, swarm-3d, pro (any size)")
+    s.add_argument("--agents", default=None, metavar="N",
+                   help="number of agents, N >= 1: required by swarm-2d, swarm-3d and pro, refused by the others")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--count", type=int, default=1)
+    s.add_argument("--count", default="1", metavar="K", help="K scenarios of seeds seed..seed+K-1 (a JSON list if K > 1)")
     s.add_argument("-o", "--output", default="-")
     s.set_defaults(func=cmd_sample)
 
@@ -231,6 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--models", default=None, help="model directory for --init mlp (default: the shipped models)")
     s.add_argument("--max-iterations", type=int, default=40)
     s.add_argument("--timeout", type=float, default=None, help="seconds")
+    _add_limit_arguments(s)
     s.add_argument("-o", "--output", default="-")
     s.set_defaults(func=cmd_solve)
 
@@ -238,14 +315,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("scenarios", metavar="SCENARIOS_DIR", help="*.json: scenarios, plan documents, or lists of scenarios")
     s.add_argument("-o", "--output", required=True, metavar="PLANS_DIR", help="<name>.json as `planner solve` writes")
     s.add_argument("--address", default=None, help="an existing Dask scheduler, tcp://host:port (default: a local cluster)")
-    s.add_argument("--workers", type=_positive(int), default=None, help="local worker processes (default: one per core)")
-    s.add_argument("--threads-per-worker", type=_positive(int), default=None, help="local threads per worker (default 1)")
-    s.add_argument("--init", choices=("interpolation", "mlp"), default="interpolation")
+    s.add_argument("--workers", default=None, metavar="N", help="local worker processes (default: one per core)")
+    s.add_argument("--threads-per-worker", default=None, metavar="N", help="threads of each local worker (default 1)")
+    s.add_argument("--init", default="interpolation", help="interpolation (the refiner's cold start) | mlp")
     s.add_argument("--models", default=None, help="model directory for --init mlp (default: the shipped models)")
-    s.add_argument("--max-iterations", type=_positive(int), default=40)
-    s.add_argument("--timeout", type=_positive(float), default=None, help="seconds per refinement")
-    s.add_argument("--max-agents", type=_positive(int), default=None, help="largest swarm accepted (default: the library's)")
-    s.add_argument("--max-horizon", type=_positive(int), default=None, help="longest horizon accepted (default: the library's)")
+    s.add_argument("--max-iterations", default="40", metavar="K", help="SCP iterations at most (default 40)")
+    s.add_argument("--timeout", default=None, metavar="SECONDS", help="time limit of each refinement")
+    _add_limit_arguments(s)
     s.add_argument("--force", action="store_true", help="redo scenarios whose plan exists (default: skip them)")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_batch)

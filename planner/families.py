@@ -6,9 +6,12 @@ from collections.abc import Callable
 
 import numpy as np
 
-from planner.scenario import DEFAULT_MEAN_MOTION, Scenario
+from planner.scenario import DEFAULT_LIMITS, DEFAULT_MEAN_MOTION, Limits, Scenario
 
-PRO_HORIZON = 100
+PRO_HORIZON = 100  # steps of one orbit (III.C, III.D)
+PRO_AXES = (25.0, 75.0)  # m: range of the PROs' semi-major axes (III.C, III.D)
+PRO_AGENT_RADIUS, PRO_CLEARANCE = 5.0, 5.0  # m (III.C, III.D)
+PRO_U_MAX = 0.01  # m/s^2 per axis (III.C, III.D)
 
 
 def _pairwise_clear(points: np.ndarray, dist: float) -> bool:
@@ -65,21 +68,39 @@ def di2d_10(rng: np.random.Generator) -> Scenario:
     )
 
 
-def pro_state(a: float, phi: float, n: float) -> np.ndarray:
-    """A state on an x-y passive relative orbit of semi-major axis a and phase phi (paper Eq. 10, 11)."""
-    return np.array(
-        [a / 2 * np.sin(phi), a * np.cos(phi), 0.0, a * n / 2 * np.cos(phi), -a * n * np.sin(phi), 0.0]
+def pro_state(a: float | np.ndarray, phi: float | np.ndarray, n: float) -> np.ndarray:
+    """The state (..., 6) on an x-y passive relative orbit of semi-major axis a and phase phi (paper Eq. 10, 11);
+    a and phi broadcast against each other."""
+    a, phi = np.broadcast_arrays(np.asarray(a, dtype=float), np.asarray(phi, dtype=float))
+    zero = np.zeros_like(a)
+    return np.stack(
+        [a / 2 * np.sin(phi), a * np.cos(phi), zero, a * n / 2 * np.cos(phi), -a * n * np.sin(phi), zero], axis=-1
+    )
+
+
+def pro_scenario(starts: np.ndarray, goals: np.ndarray, limits: Limits = DEFAULT_LIMITS) -> Scenario:
+    """The PRO-to-PRO scenario over one orbit of T = PRO_HORIZON steps between starts and goals (N, 6)."""
+    n = DEFAULT_MEAN_MOTION
+    return Scenario.model_validate(
+        {
+            "dynamics": {"model": "cwh", "mean_motion": n},
+            "dt": 2 * np.pi / (n * PRO_HORIZON),
+            "horizon": PRO_HORIZON,
+            "u_max": PRO_U_MAX,
+            "agent_radius": PRO_AGENT_RADIUS,
+            "clearance": PRO_CLEARANCE,
+            "agents": [{"start": s.tolist(), "goal": g.tolist()} for s, g in zip(starts, goals, strict=True)],
+        },
+        context={"limits": limits},
     )
 
 
 def _pro(rng: np.random.Generator, n_agents: int) -> Scenario:
-    n = DEFAULT_MEAN_MOTION
-    agent_radius, clearance = 5.0, 5.0
-    need = 2 * agent_radius + clearance
+    need = 2 * PRO_AGENT_RADIUS + PRO_CLEARANCE
 
     def draw() -> np.ndarray:
         return np.array(
-            [pro_state(rng.uniform(25, 75), rng.uniform(0, 2 * np.pi), n) for _ in range(n_agents)]
+            [pro_state(rng.uniform(*PRO_AXES), rng.uniform(0, 2 * np.pi), DEFAULT_MEAN_MOTION) for _ in range(n_agents)]
         )
 
     while True:
@@ -90,17 +111,7 @@ def _pro(rng: np.random.Generator, n_agents: int) -> Scenario:
         goals = draw()
         if _pairwise_clear(goals[:, :3], need):
             break
-    return Scenario.model_validate(
-        {
-            "dynamics": {"model": "cwh", "mean_motion": n},
-            "dt": 2 * np.pi / (n * PRO_HORIZON),
-            "horizon": PRO_HORIZON,
-            "u_max": 0.01,
-            "agent_radius": agent_radius,
-            "clearance": clearance,
-            "agents": [{"start": s.tolist(), "goal": g.tolist()} for s, g in zip(starts, goals, strict=True)],
-        }
-    )
+    return pro_scenario(starts, goals)
 
 
 def pro_1(rng: np.random.Generator) -> Scenario:

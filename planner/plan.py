@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from planner.scenario import Scenario, load_scenario
+from planner.scenario import DEFAULT_LIMITS, Limits, Scenario, load_scenario
 
 
 @dataclass
@@ -48,13 +48,14 @@ class Plan:
         }
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> Plan:
+    def from_dict(cls, data: dict[str, Any], limits: Limits = DEFAULT_LIMITS) -> Plan:
+        """The plan of a document as `to_dict` writes it; its scenario validated within `limits`."""
         if not isinstance(data, dict):
             raise ValueError("plan: expected a JSON object with scenario, states and controls")
         for key in ("scenario", "states", "controls"):
             if key not in data:
                 raise ValueError(f"{key}: missing from plan")
-        scenario = load_scenario(data["scenario"])
+        scenario = load_scenario(data["scenario"], limits)
         try:
             states = np.asarray(data["states"], dtype=float)
             controls = np.asarray(data["controls"], dtype=float)

@@ -9,6 +9,7 @@ the field and the reason.
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Annotated, Literal
@@ -41,15 +42,21 @@ MAX_PHASE_PER_STEP = 2 * math.pi  # mean_motion*dt, rad: at most one orbit per s
 #                                     periods of the relative motion, and constraints held at the steps say nothing
 #                                     about them
 STATE_SIZES = (4, 6)  # position then velocity: 2*dim numbers for dim 2 or 3
+DISTANCE_TOLERANCE = 1e-9  # relative: starts and goals placed at exactly the required distance pass despite rounding
 
 
 @dataclass(frozen=True)
 class Limits:
     """Size limits enforced at validation; pass as ``context={"limits": Limits(...)}``."""
 
-    max_agents: int = 50
-    max_horizon: int = 400
-    max_obstacles: int = 50
+    max_agents: int = 1000  # the largest swarm the refiner is built and benchmarked for
+    max_horizon: int = 1000  # a thousand steps: one orbit at a step of a tenth of a degree
+    max_obstacles: int = 50  # every agent is measured against every obstacle at every step: obstacles stay few
+
+    @classmethod
+    def unlimited(cls) -> Limits:
+        """No size limit: for scenarios the caller has made or already admitted against its own limits."""
+        return cls(max_agents=sys.maxsize, max_horizon=sys.maxsize, max_obstacles=sys.maxsize)
 
 
 DEFAULT_LIMITS = Limits()
@@ -196,32 +203,30 @@ class Scenario(_Strict):
         return self
 
     def _distance_errors(self) -> list[InitErrorDetails]:
+        """Starts and goals closer than required, to another agent's (found by a k-d tree, so a large swarm
+        costs N log N) or to an obstacle: ordered by agent, its agent errors before its obstacle errors."""
+        from scipy.spatial import cKDTree  # imported here: it costs a tenth of a second, paid by swarms only
+
         errors: list[InitErrorDetails] = []
+        need = self.agent_separation * (1 - DISTANCE_TOLERANCE)
         for name, states in (("start", self.starts), ("goal", self.goals)):
+            found: list[tuple[int, int, int, InitErrorDetails]] = []  # (agent, 0 agent | 1 obstacle, other, error)
             pos = states[:, : self.dim]
-            for i in range(self.n_agents):
-                for j in range(i + 1, self.n_agents):
-                    dist = float(np.linalg.norm(pos[i] - pos[j]))
-                    if dist < self.agent_separation * (1 - 1e-9):
-                        errors.append(
-                            _error(
-                                ("agents", j, name),
-                                f"{name} is {dist:.6g} from agent {i}'s, less than the required "
-                                f"{self.agent_separation:.6g} (2*agent_radius + clearance)",
-                                list(states[j]),
-                            )
-                        )
-                for m in range(self.n_obstacles):
-                    dist = float(np.linalg.norm(pos[i] - self.obstacle_centers[m]))
-                    if dist < self.obstacle_separation[m] * (1 - 1e-9):
-                        errors.append(
-                            _error(
-                                ("agents", i, name),
-                                f"{name} is {dist:.6g} from obstacle {m}'s center, less than the required "
-                                f"{self.obstacle_separation[m]:.6g} (agent_radius + radius + clearance)",
-                                list(states[i]),
-                            )
-                        )
+            pairs = cKDTree(pos).query_pairs(need, output_type="ndarray") if self.n_agents > 1 else np.empty((0, 2))
+            for i, j in sorted(pairs.tolist()):
+                dist = float(np.linalg.norm(pos[i] - pos[j]))
+                if dist < need:
+                    found.append((i, 0, j, _error(
+                        ("agents", j, name), f"{name} is {dist:.6g} from agent {i}'s, less than the required "
+                        f"{self.agent_separation:.6g} (2*agent_radius + clearance)", list(states[j]))))
+            if self.n_obstacles:
+                dist = np.linalg.norm(pos[:, None] - self.obstacle_centers[None], axis=-1)  # (N, M)
+                for i, m in zip(*np.nonzero(dist < self.obstacle_separation * (1 - DISTANCE_TOLERANCE)), strict=True):
+                    found.append((int(i), 1, int(m), _error(
+                        ("agents", int(i), name), f"{name} is {dist[i, m]:.6g} from obstacle {m}'s center, less than "
+                        f"the required {self.obstacle_separation[m]:.6g} (agent_radius + radius + clearance)",
+                        list(states[i]))))
+            errors += [error for *_, error in sorted(found, key=lambda f: f[:3])]
         return errors
 
     # Derived quantities, as numpy arrays with documented shapes.

@@ -1,5 +1,7 @@
 """Plain helpers shared by the tests: scenarios, scenario builders and closed-form references."""
 
+import math
+
 import numpy as np
 
 from planner.dynamics import discrete, rollout
@@ -41,6 +43,18 @@ def in_length_unit(data: dict, k: float) -> dict:
 def at_rest(*points) -> list[dict]:
     """Agents from and to rest: at_rest((start, goal), ...) with positions of any dimension."""
     return [{"start": [*p, *[0.0] * len(p)], "goal": [*q, *[0.0] * len(q)]} for p, q in points]
+
+
+def clear_grid(n_agents: int, horizon: int = 1, n_obstacles: int = 0) -> dict:
+    """n agents on a unit grid, each a tenth to the right at t = T (or where it is, for T = 1, which leaves no
+    step to move in), with obstacles in a row below the grid: a clear plan, refined at once at any size."""
+    side = math.ceil(math.sqrt(n_agents))
+    move = 0.1 if horizon > 1 else 0.0
+    agents = [{"start": [float(k % side), float(k // side), 0.0, 0.0],
+               "goal": [k % side + move, float(k // side), 0.0, 0.0]} for k in range(n_agents)]
+    obstacles = [{"center": [float(m), -1.0], "radius": 0.1} for m in range(n_obstacles)]
+    return {"dynamics": {"model": "double_integrator", "dim": 2}, "dt": 1.0, "horizon": horizon, "u_max": 0.1,
+            "agent_radius": 0.05, "clearance": 0.05, "agents": agents, "obstacles": obstacles}
 
 
 def cw_transition(n: float, t: float) -> np.ndarray:

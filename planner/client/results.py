@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 from dataclasses import dataclass
 from typing import Any
 
@@ -19,7 +18,7 @@ from planner.scenario import Limits, Scenario, load_scenario
 from planner.status import JobStatus
 
 # The service has validated every scenario it answers with, against its own (configurable) size limits.
-ANSWERED_LIMITS = Limits(max_agents=sys.maxsize, max_horizon=sys.maxsize, max_obstacles=sys.maxsize)
+ANSWERED_LIMITS = Limits.unlimited()
 
 
 @dataclass(frozen=True)

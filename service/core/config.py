@@ -16,7 +16,6 @@ from planner import Limits, Scenario
 from planner.guesses import DEFAULT_MODEL_DIR
 
 _DEFAULT_LIMITS = Limits()
-_NO_LIMIT = 2**31 - 1
 APP_NAME = "swarm-planner"  # the service's folder in the user's data directory
 STORE_FILE = "jobs.sqlite"
 
@@ -31,8 +30,9 @@ def default_data_dir() -> Path:
 
 def admitted(scenario: dict) -> Scenario:
     """A scenario the service has already admitted (checked against its own limits when it was posted, which
-    may exceed the library's defaults): validated again without size limits."""
-    return Scenario.model_validate(scenario, context={"limits": Limits(_NO_LIMIT, _NO_LIMIT, _NO_LIMIT)})
+    may exceed the library's defaults): validated again without size limits. Every reading of a stored scenario
+    (the worker, plot.png, the jobs) goes through here, never through the library's default limits."""
+    return Scenario.model_validate(scenario, context={"limits": Limits.unlimited()})
 
 
 class Settings(BaseSettings):
@@ -57,10 +57,12 @@ class Settings(BaseSettings):
                             "starts, and resolved then")
     result_ttl_s: float = Field(3600.0, gt=0, description="finished plans are deleted this long after they end: "
                                 "long enough for a client to fetch them, short enough to bound the store")
-    max_agents: int = Field(_DEFAULT_LIMITS.max_agents, ge=1, description="the library's scenario limit (422 beyond)")
-    max_horizon: int = Field(_DEFAULT_LIMITS.max_horizon, ge=1, description="the library's scenario limit (422 beyond)")
-    max_obstacles: int = Field(_DEFAULT_LIMITS.max_obstacles, ge=0,
-                               description="the library's scenario limit (422 beyond)")
+    max_agents: int = Field(_DEFAULT_LIMITS.max_agents, ge=1, description="most agents of a scenario, 422 beyond: "
+                            "the library's default, the largest swarm the refiner is built for")
+    max_horizon: int = Field(_DEFAULT_LIMITS.max_horizon, ge=1, description="most steps T of a scenario, 422 beyond: "
+                             "the library's default")
+    max_obstacles: int = Field(_DEFAULT_LIMITS.max_obstacles, ge=0, description="most obstacles of a scenario, "
+                               "422 beyond: the library's default")
     max_body_bytes: int = Field(1_000_000, ge=1024, description="larger request bodies answer 413: a bound on "
                                 "the memory and parsing time one request can take")
     model_dir: str = Field(str(DEFAULT_MODEL_DIR), description="folder with the trained guess models; the models "
@@ -98,6 +100,7 @@ class Settings(BaseSettings):
 
     @property
     def limits(self) -> Limits:
+        """The scenario size limits of every request (`validation_context`); the one `Limits` of the service."""
         return Limits(max_agents=self.max_agents, max_horizon=self.max_horizon, max_obstacles=self.max_obstacles)
 
     @model_validator(mode="after")

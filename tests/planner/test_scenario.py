@@ -88,7 +88,7 @@ def test_no_agents_rejected():
 def test_limits_on_agents_and_horizon():
     errs = errors_of(BASE, limits=Limits(max_agents=1))
     assert "limit" in errs["agents"]
-    errs = errors_of(with_(horizon=500))
+    errs = errors_of(with_(horizon=Limits().max_horizon + 1))
     assert "limit" in errs["horizon"]
 
 
