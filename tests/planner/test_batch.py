@@ -13,6 +13,7 @@ from distributed import Client, LocalCluster  # noqa: E402
 
 from planner import sample  # noqa: E402
 from planner.batch.engine import Item, map_to_files, write_atomically, write_json  # noqa: E402
+from planner.batch.plans import scenario_items  # noqa: E402
 from planner.cli import main  # noqa: E402
 
 
@@ -38,27 +39,29 @@ def _folder(tmp_path, head_on_swap) -> tuple:
 NAMES = {"one-1", "one-2", "pair-0", "pair-1", "swap"}
 
 
-def _batch(capsys, *argv: str) -> tuple[int, str]:
+def _batch(capsys, *argv: str, progress: bool = False) -> tuple[int, str]:
     """The exit status of `planner batch ARGV` (a failed plan exits 1 through SystemExit) and its stderr."""
     try:
-        code = main(["batch", *argv, "--no-progress"])
+        code = main(["batch", *argv, *([] if progress else ["--no-progress"])])
     except SystemExit as exc:
         code = exc.code
     return code, capsys.readouterr().err
 
 
-def _solved(tmp_path, capsys, scenario: dict) -> dict:
+def _solved(tmp_path, capsys, scenario: dict, *argv: str) -> dict:
+    """`planner solve`'s plan document for the scenario."""
     scen, plan = tmp_path / "solve-in.json", tmp_path / "solve-out.json"
     scen.write_text(json.dumps(scenario))
-    assert main(["solve", str(scen), "-o", str(plan)]) == 0
+    assert main(["solve", str(scen), *argv, "-o", str(plan)]) == 0
     capsys.readouterr()
     return json.loads(plan.read_text())
 
 
 def test_a_local_two_worker_cluster_writes_the_plans_planner_solve_writes(tmp_path, capsys, head_on_swap):
     scenarios, plans = _folder(tmp_path, head_on_swap)
-    code, err = _batch(capsys, str(scenarios), "-o", str(plans), "--workers", "2")
+    code, err = _batch(capsys, str(scenarios), "-o", str(plans), "--workers", "2", progress=True)
     assert code == 0 and "5 done, 0 skipped (output exists), 0 failed" in err
+    assert "plans: 100%" in err and "5/5" in err  # the progress bar, on stderr
     assert {p.name for p in plans.iterdir()} == {f"{n}.json" for n in NAMES}  # no temporary or error files
     for name in NAMES:
         doc = json.loads((plans / f"{name}.json").read_text())
@@ -81,8 +84,12 @@ def test_a_rerun_skips_finished_plans_and_force_redoes_them(tmp_path, capsys, sc
     assert code == 0 and "1 done, 4 skipped (output exists), 0 failed" in err
     assert (plans / "one-1.json").read_bytes() == kept  # untouched: not even rewritten
     assert json.loads((plans / "swap.json").read_text())["metrics"]["feasible"]
-    code, err = _batch(capsys, str(scenarios), "-o", str(plans), "--address", scheduler, "--force")
+    code, err = _batch(capsys, str(scenarios), "-o", str(plans), "--address", scheduler, "--force", "--init", "mlp")
     assert code == 0 and "5 done, 0 skipped (output exists), 0 failed" in err
+    doc = json.loads((plans / "one-1.json").read_text())
+    assert doc["solver"]["init"] == "mlp" and doc["solver"]["warm_started"]  # the shipped di2d-1 model, on the workers
+    want = _solved(tmp_path, capsys, doc["scenario"], "--init", "mlp")
+    assert doc["metrics"] == want["metrics"] and doc["solver"]["iterations"] == want["solver"]["iterations"]
 
 
 def test_bad_scenario_files_are_reported_and_the_batch_goes_on(tmp_path, capsys, scheduler, head_on_swap):
@@ -115,6 +122,10 @@ def test_bad_scenario_files_are_reported_and_the_batch_goes_on(tmp_path, capsys,
     (["scenarios", "-o", "plans", "--address", "tcp://127.0.0.1:8786", "--workers", "2"], "--address brings its own"),
     (["scenarios", "-o", "plans", "--address", "no-port"], "missing port"),
     (["empty", "-o", "plans"], "no scenario files"),
+    (["scenarios", "-o", "plans", "--workers", "0"], "--workers: expected at least 1"),
+    (["scenarios", "-o", "plans", "--timeout", "-1"], "--timeout: expected seconds > 0"),
+    (["scenarios", "-o", "plans", "--init", "plan.json"], "--init: expected one of interpolation, mlp"),
+    (["scenarios", "-o", "plans", "--max-agents", "many"], "--max-agents: expected a whole number"),
 ])
 def test_bad_arguments_exit_2_with_one_line(tmp_path, capsys, monkeypatch, head_on_swap, argv, reason):
     _folder(tmp_path, head_on_swap)
@@ -165,3 +176,13 @@ def test_every_worker_of_a_connected_cluster_runs_blas_on_one_thread(scheduler):
     for worker_pools in pools.values():
         blas = [p for p in worker_pools if p["user_api"] == "blas"]
         assert blas and all(p["num_threads"] == 1 for p in blas)
+
+
+def test_a_list_element_named_like_another_file_is_reported_not_overwritten(tmp_path):
+    one = sample("di2d-1", 1).model_dump(mode="json")
+    (tmp_path / "a-0.json").write_text(json.dumps(one))
+    (tmp_path / "a.json").write_text(json.dumps([one, one]))
+    (tmp_path / ".hidden.json").write_text("{")
+    items, failed = scenario_items(tmp_path)
+    assert [item.name for item in items] == ["a-0", "a-1"]
+    assert failed == {"a-0@a.json": "a.json: the name a-0 is taken by a-0.json"}
