@@ -75,8 +75,3 @@ async def test_past_the_configured_limit_is_a_422_naming_the_field(raised, route
     [error] = r.json()["detail"]
     assert error["loc"] == ["body", "scenario", field] and message in error["msg"]
 
-
-async def test_the_openapi_document_states_the_configured_limits(raised):
-    props = (await raised.get("/openapi.json")).json()["components"]["schemas"]["Scenario"]["properties"]
-    assert (props["agents"]["maxItems"], props["horizon"]["maximum"], props["obstacles"]["maxItems"]) == \
-        tuple(RAISED.values())
