@@ -50,7 +50,7 @@ class Limits:
     """Size limits enforced at validation; pass as ``context={"limits": Limits(...)}``."""
 
     max_agents: int = 1000  # the largest swarm the refiner is built and benchmarked for
-    max_horizon: int = 1000  # a thousand steps: one orbit at a step of a tenth of a degree
+    max_horizon: int = 1000  # ten orbits at the paper's PRO step (100 steps an orbit)
     max_obstacles: int = 50  # every agent is measured against every obstacle at every step: obstacles stay few
 
     @classmethod
