@@ -1,0 +1,236 @@
+"""Polish: a plan moved to the exact optimum of the fuel LP linearized at it, by HiGHS. Pure functions.
+
+At a plan, each agent-agent pair (i, j) and agent-obstacle pair (i, m) that comes within (1 + buffer) times its
+required distance d at a step 0 < t < T gets the half-space nu . (p_i(t) - p_j(t)) >= d (p_j = c_m for an
+obstacle), nu the unit vector between the centres at the plan. A half-space of any unit normal lies inside the
+keep-out ball's complement (nu . r >= d implies |r| >= d), so every solution of the LP is collision-free
+exactly, with no trust region. The LP is condensed: the controls are its only variables (u = u_max (w+ - w-),
+w+ and w- in [0, 1]), positions are affine in them (the rollout maps of `planner.dynamics.horizon_maps`), each
+agent's x(T) equals its goal, and fuel is sum |u| dt. A pair row has nonzeros in its two agents' columns only,
+so the matrix is sparse; the near pairs come from a k-d tree per step, never from all pairs.
+
+A pair outside the buffer can come close in the LP's solution (nothing holds it apart): its row joins, taken
+at the plan, and the LP is solved again (constraint generation). The polished plan is then relinearized and
+polished again, up to `rounds` times while its fuel decreases. Each LP has the plan it was linearized at as
+a feasible point (the normal at the plan makes its half-space tight at the centres' distance), so the fuel
+never rises, and a plan is only ever replaced by a feasible one with less fuel.
+
+Centres nearly coincident (a deep crossing) have no direction to take a normal along: polish declines.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.optimize import linprog
+from scipy.spatial import cKDTree
+
+from planner.dynamics import HorizonMaps, horizon_maps
+from planner.metrics import Metrics, evaluate, state_scale
+from planner.refiner.finish import rollout
+from planner.scenario import Scenario
+
+POLISH_BUFFER = 0.5  # pairs closer than (1 + this) * d get half-spaces: the ones a local optimum can make tight
+HALF_SPACE_MARGIN = 1e-8  # relative margin on each required distance: HiGHS's feasibility tolerance cannot undo it
+COINCIDENT = 1e-6  # centres closer than this times d have no meaningful direction: no normal, polish declines
+FUEL_DECREASE = 1e-9  # a round must lower the fuel by at least this (relative) to count, and to earn another
+CUT_ROUNDS = 4  # pairs outside the buffer that come closer than d: their rows join, this many times at most
+HIGHS_TOLERANCE = 1e-9  # HiGHS's primal and dual feasibility tolerances, on rows in units of the state scale
+
+
+@dataclass(frozen=True)
+class NearPairs:
+    """Pairs closer than a factor of their required distance at steps 0 < t < T: agents (K, 3) rows (i, j, t)
+    with i < j; obstacles (L, 3) rows (i, m, t)."""
+
+    agents: np.ndarray
+    obstacles: np.ndarray
+
+    def union(self, other: NearPairs) -> NearPairs:
+        """Both sets of pairs, each pair once."""
+        return NearPairs(_unique_rows(self.agents, other.agents), _unique_rows(self.obstacles, other.obstacles))
+
+    @property
+    def size(self) -> int:
+        return len(self.agents) + len(self.obstacles)
+
+
+@dataclass(frozen=True)
+class PolishResult:
+    """What `polish_plan` did. states (N, T+1, nx), controls (N, T, nu): the polished plan, or None when no
+    feasible plan with less fuel than the given one was found; fuel_before: the given plan's fuel; fuel: the
+    returned plan's (fuel_before when None); rounds: linearizations that lowered the fuel; lp_solves: LPs solved
+    (constraint generation included); rows: half-spaces of the last LP; status: "polished", "optimal" (the
+    first LP found no better plan), "coincident" (a near pair's centres coincide), or the reason an LP failed;
+    metrics: of the returned plan, or of the given one when None."""
+
+    states: np.ndarray | None
+    controls: np.ndarray | None
+    fuel_before: float
+    fuel: float
+    rounds: int
+    lp_solves: int
+    rows: int
+    status: str
+    metrics: Metrics
+
+    @property
+    def reduction(self) -> float:
+        """Relative fuel reduction, (fuel_before - fuel) / fuel_before (0 for a plan without fuel)."""
+        return (self.fuel_before - self.fuel) / self.fuel_before if self.fuel_before > 0 else 0.0
+
+
+def _unique_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    both = np.concatenate([a, b]).reshape(-1, 3)
+    return np.unique(both, axis=0) if len(both) else both
+
+
+def near_pairs(scenario: Scenario, states: np.ndarray, factor: float) -> NearPairs:
+    """The pairs of states (N, T+1, nx) whose centres are at most factor times their required distance apart at
+    a step 0 < t < T: one k-d tree per step for the agents, one over every position for the obstacles."""
+    s = scenario
+    pos = states[:, 1 : s.horizon, : s.dim]  # (N, T-1, dim): the inner steps
+    agents = [np.zeros((0, 3), dtype=int)]
+    if s.n_agents > 1:
+        for k in range(pos.shape[1]):
+            ij = cKDTree(pos[:, k]).query_pairs(factor * s.agent_separation, output_type="ndarray")  # (K, 2), i < j
+            agents.append(np.column_stack([ij, np.full(len(ij), k + 1)]))
+    obstacles = np.zeros((0, 3), dtype=int)
+    if s.n_obstacles and pos.shape[1]:
+        flat = pos.reshape(-1, s.dim)  # row i * (T-1) + k
+        hits = cKDTree(flat).sparse_distance_matrix(cKDTree(s.obstacle_centers),
+                                                    factor * float(s.obstacle_separation.max()), output_type="ndarray")
+        hits = hits[hits["v"] <= factor * s.obstacle_separation[hits["j"]]]
+        i, k = np.divmod(hits["i"].astype(int), pos.shape[1])
+        obstacles = np.column_stack([i, hits["j"].astype(int), k + 1])
+    return NearPairs(np.concatenate(agents).astype(int), obstacles.astype(int).reshape(-1, 3))
+
+
+def _normals(diff: np.ndarray, need: np.ndarray) -> np.ndarray | None:
+    """Unit normals (K, dim) of centre differences diff (K, dim); None when a pair's centres are closer than
+    COINCIDENT times its required distance need (K,)."""
+    dist = np.linalg.norm(diff, axis=1)
+    if np.any(dist < COINCIDENT * need):
+        return None
+    return diff / dist[:, None]
+
+
+def _half_spaces(scenario: Scenario, maps: HorizonMaps, states: np.ndarray, pairs: NearPairs, margin: float,
+                 length: float) -> tuple[sp.csr_matrix, np.ndarray] | None:
+    """The half-spaces of pairs, linearized at states (N, T+1, nx), as rows m u >= rhs of the stacked controls
+    u (N*T*nu,) of every agent, in units of length: (m (K+L, N*T*nu) sparse, rhs (K+L,)); None when a pair's
+    centres coincide."""
+    s, dim, nx, n_u = scenario, scenario.dim, scenario.nx, scenario.horizon * scenario.nu
+    blocks, rhs = [], []
+    i, j, t = pairs.agents.T
+    need = np.full(len(i), s.agent_separation)
+    obs_i, obs_m, obs_t = pairs.obstacles.T
+    obs_need = s.obstacle_separation[obs_m]
+    for kind, (a, t_, other, d) in (("agents", (i, t, states[j, t, :dim], need)),
+                                   ("obstacles", (obs_i, obs_t, s.obstacle_centers[obs_m], obs_need))):
+        normal = _normals(states[a, t_, :dim] - other, d)
+        if normal is None:
+            return None
+        idx = t_[:, None] * nx + np.arange(dim)  # (K, dim): position rows of the rollout maps
+        w = np.einsum("kd,kdc->kc", normal, maps.gamma[idx])  # (K, T*nu): n . p(t) per control of the agent
+        free = np.einsum("kd,kdc,kc->k", normal, maps.phi[idx], s.starts[a])  # the start's share of n . p(t)
+        row0 = sum(len(r) for r in rhs)
+        rows = np.repeat(np.arange(len(a)) + row0, n_u)
+        blocks.append((w.ravel(), rows, (a[:, None] * n_u + np.arange(n_u)).ravel()))
+        if kind == "agents":
+            blocks.append((-w.ravel(), rows, (j[:, None] * n_u + np.arange(n_u)).ravel()))
+            free = free - np.einsum("kd,kdc,kc->k", normal, maps.phi[idx], s.starts[j])
+            rhs.append(d * (1 + margin) - free)
+        else:
+            rhs.append(d * (1 + margin) + np.einsum("kd,kd->k", normal, other) - free)
+    data, rows, cols = (np.concatenate(parts) for parts in zip(*blocks, strict=True))
+    keep = data != 0.0  # a step's position depends on the controls before it only
+    m = sp.csr_matrix((data[keep] / length, (rows[keep], cols[keep])), shape=(pairs.size, s.n_agents * n_u))
+    return m, np.concatenate(rhs) / length
+
+
+def linearized_lp(scenario: Scenario, states: np.ndarray, pairs: NearPairs, margin: float = HALF_SPACE_MARGIN,
+                  maps: HorizonMaps | None = None) -> tuple[np.ndarray | None, str]:
+    """The least-fuel controls (N, T, nu) with |u| <= u_max, x(T) = goal for each agent, and the half-spaces of
+    pairs linearized at states (N, T+1, nx), their required distances raised by the relative margin; solved
+    exactly by HiGHS. Returns (controls or None, HiGHS's message)."""
+    s = scenario
+    maps = horizon_maps(s) if maps is None else maps
+    scale = state_scale(s)
+    n_u = s.horizon * s.nu
+    spaces = _half_spaces(s, maps, states, pairs, margin, float(scale[0]))
+    if spaces is None:
+        return None, "coincident"
+    m, rhs = spaces
+    g = sp.csr_matrix(maps.g / scale[:, None] * s.u_max)  # (nx, T*nu): scaled controls -> scaled x(T)
+    eq = sp.kron(sp.identity(s.n_agents, format="csr"), g, format="csr")
+    eq_rhs = ((s.goals - s.starts @ maps.a_t.T) / scale).ravel()
+    m = m * s.u_max
+    res = linprog(np.ones(2 * s.n_agents * n_u), A_ub=sp.hstack([-m, m], format="csr"), b_ub=-rhs,
+                  A_eq=sp.hstack([eq, -eq], format="csr"), b_eq=eq_rhs, bounds=(0.0, 1.0), method="highs",
+                  options={"primal_feasibility_tolerance": HIGHS_TOLERANCE,
+                           "dual_feasibility_tolerance": HIGHS_TOLERANCE})
+    if res.status != 0:
+        return None, res.message
+    w = res.x[: s.n_agents * n_u] - res.x[s.n_agents * n_u :]
+    u = np.clip(w, -1.0, 1.0) * s.u_max
+    return u.reshape(s.n_agents, s.horizon, s.nu), res.message
+
+
+def _polish_round(scenario: Scenario, maps: HorizonMaps, states: np.ndarray, buffer: float, margin: float
+                  ) -> tuple[np.ndarray | None, np.ndarray | None, int, int, str]:
+    """One linearization at states (N, T+1, nx): the LP's plan (states, controls), or (None, None), with the
+    LPs solved, the rows of the last and its status. Pairs outside the buffer that the solution brings closer
+    than their required distance join the rows (normals at states) and the LP is solved again."""
+    pairs = near_pairs(scenario, states, 1 + buffer)
+    for solves in range(1, CUT_ROUNDS + 2):
+        controls, status = linearized_lp(scenario, states, pairs, margin, maps)
+        if controls is None:
+            return None, None, solves, pairs.size, status
+        new = rollout(scenario, controls, maps)[0]
+        close = near_pairs(scenario, new, 1.0)
+        grown = pairs.union(close)
+        if grown.size == pairs.size:
+            return new, controls, solves, pairs.size, status
+        pairs = grown
+    return None, None, solves, pairs.size, "pairs outside the buffer still collide"
+
+
+def polish_plan(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *, rounds: int = 2,
+                buffer: float = POLISH_BUFFER, margin: float = HALF_SPACE_MARGIN) -> PolishResult:
+    """Polish the plan (states (N, T+1, nx), controls (N, T, nu)): linearize its half-spaces (pairs within
+    (1 + buffer) d), solve that LP exactly, and repeat at the new plan up to `rounds` times while the fuel
+    drops by more than FUEL_DECREASE. A round's plan replaces the one before only when it is feasible by
+    `evaluate` and has less fuel (any feasible plan replaces an infeasible given one). See `PolishResult`."""
+    maps = horizon_maps(scenario)
+    given = evaluate(scenario, states, controls)
+    best, best_metrics, base = None, given, states
+    done = solves = rows = 0
+    status = "optimal"
+    for _ in range(rounds):
+        new_states, new_controls, n_solves, rows, lp_status = _polish_round(scenario, maps, base, buffer, margin)
+        solves += n_solves
+        if new_states is None:
+            status = status if done else lp_status
+            break
+        metrics = evaluate(scenario, new_states, new_controls)
+        if not metrics.feasible:
+            status = status if done else "the LP's plan is not feasible"
+            break
+        if best_metrics.feasible and metrics.fuel >= best_metrics.fuel * (1 - FUEL_DECREASE):
+            break
+        best, best_metrics, base = (new_states, new_controls), metrics, new_states
+        done, status = done + 1, "polished"
+    plan = best or (None, None)
+    return PolishResult(*plan, given.fuel, best_metrics.fuel, done, solves, rows, status, best_metrics)
+
+
+def polish(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *, rounds: int = 2,
+           buffer: float = POLISH_BUFFER, margin: float = HALF_SPACE_MARGIN) -> tuple[np.ndarray, np.ndarray] | None:
+    """The polished plan (states (N, T+1, nx), controls (N, T, nu)) of `polish_plan`: feasible with less fuel
+    than the given plan, or None when there is none (the given plan is already the LP's optimum, a near
+    pair's centres coincide, or an LP failed)."""
+    result = polish_plan(scenario, states, controls, rounds=rounds, buffer=buffer, margin=margin)
+    return None if result.states is None else (result.states, result.controls)
