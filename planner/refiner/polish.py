@@ -29,6 +29,7 @@ from scipy.spatial import cKDTree
 
 from planner.dynamics import HorizonMaps, horizon_maps
 from planner.metrics import Metrics, evaluate, state_scale
+from planner.proximity import near_pairs as agent_pairs
 from planner.refiner.finish import rollout
 from planner.scenario import Scenario
 
@@ -88,24 +89,21 @@ def _unique_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def near_pairs(scenario: Scenario, states: np.ndarray, factor: float) -> NearPairs:
-    """The pairs of states (N, T+1, nx) whose centres are at most factor times their required distance apart at
-    a step 0 < t < T: one k-d tree per step for the agents, one over every position for the obstacles."""
+    """The pairs of states (N, T+1, nx) whose centres are closer than factor times their required distance at a
+    step 0 < t < T: the agents' from `planner.proximity`, the obstacles' from one k-d tree over every position."""
     s = scenario
     pos = states[:, 1 : s.horizon, : s.dim]  # (N, T-1, dim): the inner steps
-    agents = [np.zeros((0, 3), dtype=int)]
-    if s.n_agents > 1:
-        for k in range(pos.shape[1]):
-            ij = cKDTree(pos[:, k]).query_pairs(factor * s.agent_separation, output_type="ndarray")  # (K, 2), i < j
-            agents.append(np.column_stack([ij, np.full(len(ij), k + 1)]))
+    i, j, k, _ = agent_pairs(pos, factor * s.agent_separation)
+    agents = np.column_stack([i, j, k + 1])
     obstacles = np.zeros((0, 3), dtype=int)
     if s.n_obstacles and pos.shape[1]:
         flat = pos.reshape(-1, s.dim)  # row i * (T-1) + k
         hits = cKDTree(flat).sparse_distance_matrix(cKDTree(s.obstacle_centers),
                                                     factor * float(s.obstacle_separation.max()), output_type="ndarray")
-        hits = hits[hits["v"] <= factor * s.obstacle_separation[hits["j"]]]
+        hits = hits[hits["v"] < factor * s.obstacle_separation[hits["j"]]]
         i, k = np.divmod(hits["i"].astype(int), pos.shape[1])
         obstacles = np.column_stack([i, hits["j"].astype(int), k + 1])
-    return NearPairs(np.concatenate(agents).astype(int), obstacles.astype(int).reshape(-1, 3))
+    return NearPairs(agents.astype(int).reshape(-1, 3), obstacles.astype(int).reshape(-1, 3))
 
 
 def _normals(diff: np.ndarray, need: np.ndarray) -> np.ndarray | None:
