@@ -39,6 +39,7 @@ COINCIDENT = 1e-6  # centres closer than this times d have no meaningful directi
 FUEL_DECREASE = 1e-9  # a round must lower the fuel by at least this (relative) to count, and to earn another
 CUT_ROUNDS = 4  # pairs outside the buffer that come closer than d: their rows join, this many times at most
 HIGHS_TOLERANCE = 1e-9  # HiGHS's primal and dual feasibility tolerances, on rows in units of the state scale
+HIGHS_PRESOLVE = False  # these LPs have no redundant rows or fixed columns to remove; presolve costs a solve's time
 
 
 @dataclass(frozen=True)
@@ -168,7 +169,7 @@ def linearized_lp(scenario: Scenario, states: np.ndarray, pairs: NearPairs, marg
     m = m * s.u_max
     res = linprog(np.ones(2 * s.n_agents * n_u), A_ub=sp.hstack([-m, m], format="csr"), b_ub=-rhs,
                   A_eq=sp.hstack([eq, -eq], format="csr"), b_eq=eq_rhs, bounds=(0.0, 1.0), method="highs",
-                  options={"primal_feasibility_tolerance": HIGHS_TOLERANCE,
+                  options={"presolve": HIGHS_PRESOLVE, "primal_feasibility_tolerance": HIGHS_TOLERANCE,
                            "dual_feasibility_tolerance": HIGHS_TOLERANCE})
     if res.status != 0:
         return None, res.message
