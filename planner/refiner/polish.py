@@ -7,19 +7,20 @@ keep-out ball's complement (nu . r >= d implies |r| >= d), so every solution of 
 exactly, with no trust region. The LP is condensed: the controls are its only variables (u = u_max (w+ - w-),
 w+ and w- in [0, 1]), positions are affine in them (the rollout maps of `planner.dynamics.horizon_maps`), each
 agent's x(T) equals its goal, and fuel is sum |u| dt. A pair row has nonzeros in its two agents' columns only,
-so the matrix is sparse; the near pairs come from a k-d tree per step, never from all pairs.
+so the matrix is sparse; the near pairs come from `planner.proximity` and a k-d tree, never from a loop over all pairs.
 
 A pair outside the buffer can come close in the LP's solution (nothing holds it apart): its row joins, taken
 at the plan, and the LP is solved again (constraint generation). The polished plan is then relinearized and
-polished again, up to `rounds` times while its fuel decreases. Each LP has the plan it was linearized at as
-a feasible point (the normal at the plan makes its half-space tight at the centres' distance), so the fuel
-never rises, and a plan is only ever replaced by a feasible one with less fuel.
+polished again, up to `rounds` times while a round still lowers its fuel by more than SETTLED. Each LP has the
+plan it was linearized at as a feasible point (the normal at the plan makes its half-space tight at the
+centres' distance), so the fuel never rises, and a plan is only ever replaced by a feasible one with less fuel.
 
 Centres nearly coincident (a deep crossing) have no direction to take a normal along: polish declines.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,7 +37,9 @@ from planner.scenario import Scenario
 POLISH_BUFFER = 0.5  # pairs closer than (1 + this) * d get half-spaces: the ones a local optimum can make tight
 HALF_SPACE_MARGIN = 1e-8  # relative margin on each required distance: HiGHS's feasibility tolerance cannot undo it
 COINCIDENT = 1e-6  # centres closer than this times d have no meaningful direction: no normal, polish declines
-FUEL_DECREASE = 1e-9  # a round must lower the fuel by at least this (relative) to count, and to earn another
+FUEL_DECREASE = 1e-9  # a round must lower the fuel by at least this (relative) to replace the plan
+SETTLED = 1e-5  # a round that lowered the fuel by less than this (relative) is the last: the next gains less still
+ROUNDS = 20  # linearizations at most: small plans settle in a few, crowded swarms and long CWH horizons in many more
 CUT_ROUNDS = 4  # pairs outside the buffer that come closer than d: their rows join, this many times at most
 HIGHS_TOLERANCE = 1e-9  # HiGHS's primal and dual feasibility tolerances, on rows in units of the state scale
 HIGHS_PRESOLVE = False  # these LPs have no redundant rows or fixed columns to remove; presolve costs a solve's time
@@ -65,7 +68,8 @@ class PolishResult:
     feasible plan with less fuel than the given one was found; fuel_before: the given plan's fuel; fuel: the
     returned plan's (fuel_before when None); rounds: linearizations that lowered the fuel; lp_solves: LPs solved
     (constraint generation included); rows: half-spaces of the last LP; status: "polished", "optimal" (the
-    first LP found no better plan), "coincident" (a near pair's centres coincide), or the reason an LP failed;
+    first LP found no better plan), "coincident" (a near pair's centres coincide), "time_limit" (the deadline
+    passed before the first LP), or the reason an LP failed;
     metrics: of the returned plan, or of the given one when None."""
 
     states: np.ndarray | None
@@ -197,11 +201,14 @@ def _polish_round(scenario: Scenario, maps: HorizonMaps, states: np.ndarray, buf
     return None, None, solves, pairs.size, "pairs outside the buffer still collide"
 
 
-def polish_plan(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *, rounds: int = 2,
-                buffer: float = POLISH_BUFFER, margin: float = HALF_SPACE_MARGIN) -> PolishResult:
+def polish_plan(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *, rounds: int = ROUNDS,
+                buffer: float = POLISH_BUFFER, margin: float = HALF_SPACE_MARGIN, deadline: float | None = None
+                ) -> PolishResult:
     """Polish the plan (states (N, T+1, nx), controls (N, T, nu)): linearize its half-spaces (pairs within
     (1 + buffer) d), solve that LP exactly, and repeat at the new plan up to `rounds` times while the fuel
-    drops by more than FUEL_DECREASE. A round's plan replaces the one before only when it is feasible by
+    drops: a round that lowers it by less than FUEL_DECREASE is discarded, one that lowers it by less than
+    SETTLED is the last. deadline: a `time.perf_counter()` reading after which no further LP starts (status
+    "time_limit" when none did; one LP is not interrupted). A round's plan replaces the one before only when it is feasible by
     `evaluate` and has less fuel (any feasible plan replaces an infeasible given one). See `PolishResult`."""
     maps = horizon_maps(scenario)
     given = evaluate(scenario, states, controls)
@@ -209,6 +216,9 @@ def polish_plan(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *,
     done = solves = rows = 0
     status = "optimal"
     for _ in range(rounds):
+        if deadline is not None and time.perf_counter() > deadline:
+            status = status if done else "time_limit"
+            break
         new_states, new_controls, n_solves, rows, lp_status = _polish_round(scenario, maps, base, buffer, margin)
         solves += n_solves
         if new_states is None:
@@ -218,18 +228,23 @@ def polish_plan(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *,
         if not metrics.feasible:
             status = status if done else "the LP's plan is not feasible"
             break
-        if best_metrics.feasible and metrics.fuel >= best_metrics.fuel * (1 - FUEL_DECREASE):
+        drop = (best_metrics.fuel - metrics.fuel) / best_metrics.fuel if best_metrics.fuel > 0 else 0.0
+        if best_metrics.feasible and drop < FUEL_DECREASE:
             break
+        settled = best_metrics.feasible and drop < SETTLED
         best, best_metrics, base = (new_states, new_controls), metrics, new_states
         done, status = done + 1, "polished"
+        if settled:
+            break
     plan = best or (None, None)
     return PolishResult(*plan, given.fuel, best_metrics.fuel, done, solves, rows, status, best_metrics)
 
 
-def polish(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *, rounds: int = 2,
-           buffer: float = POLISH_BUFFER, margin: float = HALF_SPACE_MARGIN) -> tuple[np.ndarray, np.ndarray] | None:
+def polish(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *, rounds: int = ROUNDS,
+           buffer: float = POLISH_BUFFER, margin: float = HALF_SPACE_MARGIN, deadline: float | None = None
+           ) -> tuple[np.ndarray, np.ndarray] | None:
     """The polished plan (states (N, T+1, nx), controls (N, T, nu)) of `polish_plan`: feasible with less fuel
     than the given plan, or None when there is none (the given plan is already the LP's optimum, a near
     pair's centres coincide, or an LP failed)."""
-    result = polish_plan(scenario, states, controls, rounds=rounds, buffer=buffer, margin=margin)
+    result = polish_plan(scenario, states, controls, rounds=rounds, buffer=buffer, margin=margin, deadline=deadline)
     return None if result.states is None else (result.states, result.controls)

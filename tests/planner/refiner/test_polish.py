@@ -1,6 +1,8 @@
 """Polish: the exact optimum of the fuel LP linearized at a plan, checked against cvxpy, its invariants and the
 cases with known answers (no near pair: the collision-free LP optimum; coincident centres: no direction)."""
 
+import time
+
 import numpy as np
 import pytest
 
@@ -138,3 +140,10 @@ def test_pair_outside_the_buffer_that_the_lp_brings_close_gets_its_row():
     assert result.status == "polished" and result.lp_solves >= 2 and result.rows > 0
     assert result.metrics.feasible and result.metrics.min_obstacle_distance >= s.obstacle_separation[0]
     assert result.fuel < result.fuel_before
+
+
+def test_deadline_already_past_starts_no_lp(refined_di2d10):
+    s, states, controls = refined_di2d10
+    result = polish_plan(s, states, controls, deadline=time.perf_counter() - 1.0)
+    assert result.states is None and result.status == "time_limit" and result.lp_solves == 0
+    assert result.fuel == result.fuel_before
