@@ -15,7 +15,7 @@ polished plan: what a refiner that ends with that polish would leave.
 Writes bench/results/accuracy.json and prints a table.
 
     python bench/accuracy.py [--n 10] [--families di2d-1,di2d-10,pro-1,pro-10] [--sizes 50,100]
-                             [--iterations 2] [--polish-rounds 4] [--solver CLARABEL]
+                             [--iterations 2] [--polish-rounds R] [--solver CLARABEL]
 
 Swarm families (`planner.SWARM_FAMILIES`, e.g. swarm-2d) among --families run at each of --sizes agents.
 """

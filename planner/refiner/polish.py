@@ -1,9 +1,9 @@
 """Polish: a plan moved to the exact optimum of the fuel LP linearized at it, by HiGHS. Pure functions.
 
 At a plan, each agent-agent pair (i, j) and agent-obstacle pair (i, m) that comes within (1 + buffer) times its
-required distance d at a step 0 < t < T gets the half-space nu . (p_i(t) - p_j(t)) >= d (p_j = c_m for an
-obstacle), nu the unit vector between the centres at the plan. A half-space of any unit normal lies inside the
-keep-out ball's complement (nu . r >= d implies |r| >= d), so every solution of the LP is collision-free
+required distance d at a step 0 < t < T gets the half-space n . (p_i(t) - p_j(t)) >= d (p_j = c_m for an
+obstacle), n the unit vector between the centres at the plan. A half-space of any unit normal lies inside the
+keep-out ball's complement (n . r >= d implies |r| >= d), so every solution of the LP is collision-free
 exactly, with no trust region. The LP is condensed: the controls are its only variables (u = u_max (w+ - w-),
 w+ and w- in [0, 1]), positions are affine in them (the rollout maps of `planner.dynamics.horizon_maps`), each
 agent's x(T) equals its goal, and fuel is sum |u| dt. A pair row has nonzeros in its two agents' columns only,
