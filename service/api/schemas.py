@@ -251,8 +251,8 @@ class ErrorAnswer(BaseModel):
 
 def for_service(doc: dict[str, Any], settings: Any) -> dict[str, Any]:
     """FastAPI's document, told this service's settings (`service.core.config.Settings`), in place: its size
-    limits and largest timeout as the schema's bounds, and the API-key security only when a key is set (without
-    one, no call needs a key)."""
+    limits and largest timeout as the schema's bounds (the `agents` of a sampled scenario too), and the API-key
+    security only when a key is set (without one, no call needs a key)."""
     schemas = doc.get("components", {}).get("schemas", {})
     scenario = schemas.get("Scenario", {}).get("properties", {})
     bounds = {("horizon", "maximum"): settings.max_horizon, ("agents", "maxItems"): settings.max_agents,
@@ -264,6 +264,11 @@ def for_service(doc: dict[str, Any], settings: Any) -> dict[str, Any]:
     for branch in timeout.get("anyOf", []):
         if branch.get("type") == "number":
             branch["maximum"] = settings.job_timeout_s
+    sample = doc.get("paths", {}).get("/v1/scenarios/sample", {}).get("get", {})
+    for param in sample.get("parameters", []):
+        for branch in param["schema"].get("anyOf", []) if param["name"] == "agents" else []:
+            if branch.get("type") == "integer":
+                branch["maximum"] = settings.max_agents
     if settings.api_key is None:
         doc.get("components", {}).pop("securitySchemes", None)
         for item in doc.get("paths", {}).values():

@@ -6,10 +6,12 @@ import asyncio
 
 import pytest
 
-from planner import FAMILIES, sample
+from planner import FAMILIES, SWARM_FAMILIES, sample, sample_swarm
 from planner.guesses import model_infos
+from service.app import create_app
 from service.core.config import Settings
 from tests.cases import small
+from tests.service.conftest import Running, make_settings
 
 pytestmark = pytest.mark.anyio
 
@@ -27,11 +29,49 @@ async def test_every_family_can_be_sampled(client, family):
 
 
 @pytest.mark.parametrize("params,loc", [({"family": "nope"}, ["query", "family"]), ({"seed": -1}, ["query", "seed"]),
-                                        ({"seed": 2**32}, ["query", "seed"])])
+                                        ({"seed": 2**32}, ["query", "seed"]),
+                                        ({"family": "swarm-2d", "agents": 0}, ["query", "agents"])])
 async def test_sample_scenario_with_a_bad_query_answers_422(client, params, loc):
     r = await client.get("/v1/scenarios/sample", params=params)
     assert r.status_code == 422
     assert r.json()["detail"][0]["loc"] == loc
+
+
+@pytest.mark.parametrize("family", sorted(SWARM_FAMILIES))
+async def test_a_scalable_family_is_sampled_at_the_requested_size(client, family):
+    r = await client.get("/v1/scenarios/sample", params={"family": family, "agents": 12, "seed": 4})
+    assert r.status_code == 200
+    assert r.json() == sample_swarm(family, 12, 4).model_dump(mode="json")
+    assert len(r.json()["agents"]) == 12
+
+
+@pytest.mark.parametrize("params,reason", [
+    ({"family": "swarm-2d"}, "swarm-2d is sized by agents"),
+    ({"family": "di2d-10", "agents": 10}, "di2d-10 is one of the paper's fixed-size families"),
+    ({"family": "pro", "agents": Settings().max_agents + 1}, f"exceed the limit of {Settings().max_agents}"),
+])
+async def test_agents_is_required_for_scalable_families_only_and_bounded(client, params, reason):
+    r = await client.get("/v1/scenarios/sample", params=params)
+    assert r.status_code == 422
+    (item,) = r.json()["detail"]
+    assert item["loc"] == ["query", "agents"] and reason in item["msg"]
+
+
+async def test_a_sample_at_the_configured_agent_limit_is_accepted_and_one_past_it_refused(tmp_path):
+    async with Running(make_settings(tmp_path, max_agents=12)) as c:
+        at_cap = await c.get("/v1/scenarios/sample", params={"family": "swarm-2d", "agents": 12})
+        past_cap = await c.get("/v1/scenarios/sample", params={"family": "swarm-2d", "agents": 13})
+        guessed = await c.post("/v1/guess", json={"scenario": at_cap.json()})
+    assert at_cap.status_code == 200 and guessed.status_code == 200
+    assert past_cap.status_code == 422 and "13 agents exceed the limit of 12" in past_cap.json()["detail"][0]["msg"]
+
+
+def test_the_openapi_document_bounds_the_sampled_agents_by_the_configured_limit(tmp_path):
+    op = create_app(make_settings(tmp_path, max_agents=7)).openapi()["paths"]["/v1/scenarios/sample"]["get"]
+    agents = next(p for p in op["parameters"] if p["name"] == "agents")
+    bound = next(b for b in agents["schema"]["anyOf"] if b.get("type") == "integer")
+    assert (bound["minimum"], bound["maximum"]) == (1, 7) and not agents["required"]
+    assert set(SWARM_FAMILIES) <= set(next(p for p in op["parameters"] if p["name"] == "family")["schema"]["enum"])
 
 
 async def test_models_lists_the_loaded_models_and_the_fallback(client):

@@ -6,18 +6,21 @@ from typing import Annotated, Literal
 
 from fastapi import Query
 from fastapi.responses import Response
+from starlette.concurrency import run_in_threadpool
 
-from planner import FAMILIES, Scenario, sample
+from planner import FAMILIES, SWARM_FAMILIES, Scenario, sample, sample_swarm
 from service.api.deps import State
 from service.api.encoding import json_response
+from service.api.errors import unprocessable
 from service.api.guard import guarded_router
 from service.guess_adapter import INTERPOLATION_CARD
 
 MAX_SEED = 2**32 - 1  # the samplers' seeds are numpy's 32-bit seeds
+AGENTS_LOC = ["query", "agents"]
 
 router = guarded_router(tags=["discovery"])
 
-FamilyName = Literal[tuple(FAMILIES)]  # type: ignore[valid-type]
+FamilyName = Literal[tuple([*FAMILIES, *SWARM_FAMILIES])]  # type: ignore[valid-type]
 
 
 @router.get("/models", summary="The loaded guess models, with model-card metadata")
@@ -32,10 +35,33 @@ async def get_models(svc: State) -> Response:
     })
 
 
-@router.get("/scenarios/sample", summary="A scenario sampled from one of the paper's families",
-            response_model=Scenario)
+@router.get("/scenarios/sample", summary="A scenario sampled from a family: the paper's four, or one of any size",
+            response_model=Scenario,
+            description=f"The paper's families ({', '.join(FAMILIES)}) have a fixed size and take no `agents`. "
+                        f"The scalable families ({', '.join(SWARM_FAMILIES)}) need `agents`, at most the "
+                        "service's `PLANNER_MAX_AGENTS`. The same family, seed and size always give the same "
+                        "scenario.")
 async def get_sample(
+    svc: State,
     family: Annotated[FamilyName, Query(description="scenario family")] = "di2d-1",  # type: ignore[valid-type]
     seed: Annotated[int, Query(ge=0, le=MAX_SEED)] = 0,
+    agents: Annotated[int | None, Query(ge=1, description=f"number of agents: required for {', '.join(SWARM_FAMILIES)}"
+                                        ", refused for the paper's fixed-size families; at most the service's "
+                                        "PLANNER_MAX_AGENTS")] = None,
 ) -> Response:
-    return json_response(sample(family, seed).model_dump(mode="json"))
+    if family in FAMILIES:
+        if agents is not None:
+            raise unprocessable(AGENTS_LOC, f"{family} is one of the paper's fixed-size families; those sized by "
+                                            f"agents are {', '.join(SWARM_FAMILIES)}")
+        return json_response(sample(family, seed).model_dump(mode="json"))
+    if agents is None:
+        raise unprocessable(AGENTS_LOC, f"{family} is sized by agents; give the number of agents")
+    limit = svc.settings.limits.max_agents
+    if agents > limit:
+        raise unprocessable(AGENTS_LOC, f"{agents} agents exceed the limit of {limit}")
+    # A large swarm takes a noticeable time to place and encode: done in a worker thread, off the event loop.
+    return json_response(await run_in_threadpool(_swarm_document, family, agents, seed))
+
+
+def _swarm_document(family: str, agents: int, seed: int) -> dict:
+    return sample_swarm(family, agents, seed).model_dump(mode="json")
