@@ -17,7 +17,8 @@ Writes bench/results/accuracy.json and prints a table.
     python bench/accuracy.py [--n 10] [--families di2d-1,di2d-10,pro-1,pro-10] [--sizes 50,100]
                              [--iterations 2] [--polish-rounds R] [--solver CLARABEL]
 
-Swarm families (`planner.SWARM_FAMILIES`, e.g. swarm-2d) among --families run at each of --sizes agents.
+Swarm families (`planner.SWARM_FAMILIES`, e.g. swarm-2d) among --families run at each of --sizes agents, or at
+N agents when named FAMILY:N (e.g. --families di2d-10,swarm-2d:100).
 """
 
 from __future__ import annotations
@@ -143,13 +144,15 @@ def summarize(rows: list[dict]) -> dict:
 
 
 def instances(families: list[str], sizes: list[int]) -> list[tuple[str, object]]:
-    """(name, sampler of a seed) for each family, a swarm family at each size."""
+    """(name, sampler of a seed) for each family; a swarm family at each of sizes, or at N when named FAMILY:N."""
     out = []
-    for family in families:
-        if family in FAMILIES:
+    for entry in families:
+        family, _, size = entry.partition(":")
+        if family in FAMILIES and not size:
             out.append((family, lambda seed, f=family: sample(f, seed)))
         elif family in SWARM_FAMILIES:
-            out += [(f"{family}-{n}", lambda seed, f=family, n=n: sample_swarm(f, n, seed)) for n in sizes]
+            counts = [int(size)] if size else sizes
+            out += [(f"{family}-{n}", lambda seed, f=family, n=n: sample_swarm(f, n, seed)) for n in counts]
         else:
             raise SystemExit(f"error: unknown family {family!r}; choose from {', '.join([*FAMILIES, *SWARM_FAMILIES])}")
     return out
@@ -159,7 +162,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--n", type=int, default=10, help="seeds per family")
     p.add_argument("--seed", type=int, default=10_000, help="first seed")
-    p.add_argument("--families", default=",".join(FAMILIES), help="paper families and swarm families")
+    p.add_argument("--families", default=",".join(FAMILIES), help="paper families, swarm families, FAMILY:N")
     p.add_argument("--sizes", default="50", help="agent counts of the swarm families")
     p.add_argument("--iterations", type=int, default=2, help="re-linearizations of the check (and polish rounds)")
     p.add_argument("--polish-rounds", type=int, default=ROUNDS, help="rounds of the library's polish at most")
