@@ -34,12 +34,13 @@ def final_phase(state: RunState, z: np.ndarray, warm: bool) -> list[Candidate]:
     candidate is feasible, the wider-margin repair solve. Returns every finished candidate."""
     qp = state.qp
     candidates, extra, z, vertex_of = _proximal_solves(state, z, warm)
-    if qp.k_rows and vertex_of is not z:
+    if qp.k_rows and vertex_of is not z and not state.past_deadline():
         vertex = state.vertex(z).plan
         if vertex is not None:
-            extra.append(Candidate.of(state.problem.scenario, *vertex))
+            extra.append(state.offer(Candidate.of(state.problem.scenario, *vertex)))
     candidates = candidates + extra or [state.candidate(z)]
-    if qp.k_rows and not any(c.feasible for c in candidates) and not state.past_promise():
+    if qp.k_rows and not any(c.feasible for c in candidates) and state.fits(qp.refactor_s + state.candidate_s,
+                                                                            until_promise=True):
         _wider_margin_solve(state, candidates)
     return candidates
 
@@ -59,7 +60,7 @@ def _proximal_solves(state: RunState, z: np.ndarray, warm: bool
     vertex_of = None
     polish_ok = True  # until a polish fails
     for eps in final_eps:
-        if state.past_deadline() and (candidates or extra):
+        if not state.fits(qp.refactor_s) and (candidates or extra):
             state.late = True  # the time limit binds here too, once there is a plan to return
             break
         qp.update_settings(eps_abs=eps, eps_rel=eps, polishing=eps < POLISH_BELOW and polish_ok)
@@ -69,6 +70,11 @@ def _proximal_solves(state: RunState, z: np.ndarray, warm: bool
             break
         step = float(np.abs(res.x[w_cols] - z[w_cols]).max())
         polish_ok = polish_ok and res.info.status_polish != -1
+        if state.past_deadline():  # the solve ran into the deadline: its plan, and no new setup or vertex search
+            state.late = True
+            candidates.append(state.candidate(res.x))
+            z = res.x
+            break
         # Free of the trust region, a pair outside the pattern can come close: give it rows too.
         z, grown = state.grow_if_close(res.x)
         state.history.append(IterationRecord(len(state.history) + 1, p.fuel(z), p.max_slack(z), step, res.info.iter,
@@ -77,7 +83,7 @@ def _proximal_solves(state: RunState, z: np.ndarray, warm: bool
             vertex, certified, _ = state.vertex(z)
             vertex_of = z
             if vertex is not None:
-                extra.append(Candidate.of(p.scenario, *vertex))
+                extra.append(state.offer(Candidate.of(p.scenario, *vertex)))
                 if certified and extra[-1].feasible:
                     # Certified by its multipliers: the LP optimum without collision rows (no candidate can
                     # beat it), else a KKT point of the problem, the fixed point of these solves.

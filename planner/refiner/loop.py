@@ -33,6 +33,10 @@ def scp_loop(state: RunState, z: np.ndarray) -> tuple[SolverStatus, str, np.ndar
         z = res.x
         fuel, slack = p.fuel(z), p.max_slack(z)
         state.history.append(IterationRecord(it, fuel, slack, step, res.info.iter, res.info.status))
+        if state.watched and slack <= cfg.slack_tol:
+            state.candidate(z)  # a nearly feasible iterate: its finished plan may be the run's first feasible one
+        if not state.fits(qp.refactor_s):  # no refactorization (it cannot be interrupted) past the deadline
+            return SolverStatus.TIME_LIMIT, state.stop_message(), z
         converged = slack <= cfg.slack_tol and (
             step <= cfg.step_tol or abs(fuel - fuel_prev) <= cfg.fuel_tol * max(abs(fuel), FUEL_FLOOR)
         )

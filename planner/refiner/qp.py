@@ -13,6 +13,8 @@ penalty on the slacks, and a diagonal proximal term (1/2) sum rho_k (z_k - zbar_
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import osqp
 import scipy.sparse as sp
@@ -20,6 +22,10 @@ import scipy.sparse as sp
 from planner.refiner.layout import core_csc, csc_layout
 from planner.refiner.pattern import Pattern, normals
 from planner.refiner.problem import Problem
+
+# Seconds per constraint entry of the last OSQP setup in this process: a first setup's cost, estimated before it
+# runs (a time limit must not start a factorization it cannot finish).
+SETUP_RATE = [0.0]
 
 
 class QP:
@@ -34,11 +40,26 @@ class QP:
         self.tr_cols = np.zeros(0, dtype=int)  # columns under the trust region
         self.setups = 0
         self.iterations = 0
+        self.last_setup_s = 0.0  # how long the last setup took (a factorization, which cannot be interrupted)
+        self.last_update_s = 0.0  # ... and the last relinearization (a refactorization)
 
     @property
     def k_rows(self) -> int:
         """The number of collision rows."""
         return self.pattern.k_rows
+
+    @property
+    def refactor_s(self) -> float:
+        """What the next relinearization or setup of this QP will take, about: each (re)factors the KKT system."""
+        return max(self.last_setup_s, self.last_update_s)
+
+    def setup_estimate(self, pattern: Pattern) -> float:
+        """About how long a setup for `pattern` will take: this run's last setup or, before one, the process's
+        last measured setup time per constraint entry (`SETUP_RATE`) times this QP's entries."""
+        if self.last_setup_s:
+            return self.refactor_s
+        entries = self.problem.core.rows.size + (self.problem.scenario.dim + 3) * pattern.k_rows
+        return SETUP_RATE[0] * entries
 
     def _collision_entries(self, pattern: Pattern) -> tuple[np.ndarray, np.ndarray]:
         """(rows, cols) of the collision entries: one per position component of each pair, plus the slack."""
@@ -94,6 +115,7 @@ class QP:
     def setup(self, z: np.ndarray, pattern: Pattern, margin: float) -> None:
         """Set OSQP up for `pattern`, warm-started at z (core variables and the pattern's slacks) and, when the
         QP was solved before, at the last solve's duals on the rows the two patterns share."""
+        t0 = time.perf_counter()
         p = self.problem
         cfg, lay, core = p.settings, p.lay, p.core
         carry = None if self.y is None else (self.y, self.pattern, self.tr_cols)
@@ -137,6 +159,8 @@ class QP:
             self.solver.warm_start(x=z)
         self.y = None  # no solution of this QP yet
         self.setups += 1
+        self.last_setup_s = time.perf_counter() - t0
+        SETUP_RATE[0] = self.last_setup_s / a_csc.nnz
 
     def start(self, z: np.ndarray, pattern: Pattern, margin: float) -> np.ndarray:
         """Set up for `pattern` from core variables z; returns z extended by the rows' slacks (zero)."""
@@ -207,6 +231,7 @@ class QP:
         """Re-linearize the collision rows at z and recentre the proximal term; final: the final phase's bounds
         (`_bounds`); rho: new proximal weights (the diagonal of P) from now on, else the current ones. P and A
         change in one update: each matrix update refactors the KKT system."""
+        t0 = time.perf_counter()
         kwargs = {}
         coll_vals, coll_lo = self._collision_values(z, margin)
         if self.k_rows:
@@ -217,6 +242,7 @@ class QP:
         # l and u travel together: OSQP validates l <= u in its scaled units, where an equality row
         # updated on one side only can fail by rounding (and then the whole update is dropped).
         self.solver.update(q=self._q_lin - self._rho_now * z, l=lo, u=hi, **kwargs)
+        self.last_update_s = time.perf_counter() - t0
 
     def final_rho(self) -> np.ndarray:
         """Proximal weights of the final phase: light on states and slacks; on the controls, prox_control after

@@ -15,7 +15,7 @@ from planner.refiner.problem import Problem
 from planner.refiner.result import Candidate, RefineResult, SolverStatus
 from planner.refiner.settings import RefinerSettings
 from planner.refiner.start import check_start, first_iterate, initial_plan
-from planner.refiner.state import RunState, StopCheck
+from planner.refiner.state import FeasibleCallback, RunState, StopCheck
 from planner.scenario import Scenario
 
 # `solve_subproblem` tightens OSQP's tolerance beyond eps_exact until polishing succeeds, within these steps ...
@@ -30,23 +30,26 @@ def refine(
     settings: RefinerSettings | None = None,
     *,
     should_stop: StopCheck | None = None,
+    on_feasible: FeasibleCallback | None = None,
 ) -> RefineResult:
     """Refine a plan for `scenario` from the initial iterate (states (N, T+1, nx), controls (N, T, nu)); the
     controls from the states when only states are given; the cold start when None.
 
     should_stop: asked where the time limit is checked (between solves); when it answers True the run stops
-    as at its time limit (status time_limit, the best plan so far). A caller's cooperative cancel."""
-    return _run(Problem.of(scenario, settings), states, controls, should_stop)
+    as at its time limit (status time_limit, the best plan so far). A caller's cooperative cancel.
+    on_feasible: called once with the run's first feasible plan (states, controls, metrics), as soon as it is
+    found; its time is `timings["first_feasible_s"]`."""
+    return _run(Problem.of(scenario, settings), states, controls, should_stop, on_feasible)
 
 
 def _run(problem: Problem, states: np.ndarray | None, controls: np.ndarray | None,
-         should_stop: StopCheck | None) -> RefineResult:
+         should_stop: StopCheck | None, on_feasible: FeasibleCallback | None = None) -> RefineResult:
     t_start = time.perf_counter()
     cfg = problem.settings
     warm = states is not None
     states, controls = initial_plan(problem, states, controls)
     z = problem.to_z(np.asarray(states, float), np.asarray(controls, float))
-    state = RunState.begin(problem, t_start, should_stop)
+    state = RunState.begin(problem, t_start, should_stop, on_feasible)
     clear = None  # a warm start's exact plan, clear of every keep-out zone
     if warm:
         check = check_start(state, z)
@@ -59,7 +62,7 @@ def _run(problem: Problem, states: np.ndarray | None, controls: np.ndarray | Non
     elif not problem.convex:
         coarse_refine = refine if should_stop is None else partial(refine, should_stop=should_stop)
         z = first_iterate(state, z, np.asarray(states, float) if warm else None, coarse_refine)
-        if state.past_deadline():  # no QP setup (a factorization) past the deadline: the start's plan it is
+        if not state.fits(state.qp.setup_estimate(initial_pattern(problem, z))):  # no setup that would end late
             t_setup = time.perf_counter() - t_start
             return _result(state, SolverStatus.TIME_LIMIT, state.stop_message(), [state.candidate(z)], t_start,
                            t_setup, 0.0, warm)
@@ -79,7 +82,10 @@ def _run(problem: Problem, states: np.ndarray | None, controls: np.ndarray | Non
 def _result(state: RunState, status: SolverStatus, message: str, candidates: list[Candidate], t_start: float,
             t_setup: float, t_solve: float, warm: bool) -> RefineResult:
     """The result of the best candidate (`best_candidate`); infeasible when even that one is, except that a run
-    stopped early keeps status time_limit (the best plan so far, with its violations)."""
+    stopped early keeps status time_limit (the best plan so far, with its violations). A watched run
+    (`RunState.watched`) also weighs the best feasible plan it met on the way, e.g. in the loop."""
+    if state.watched and state.best is not None:
+        candidates = [*candidates, state.best]
     best = best_candidate(candidates)
     metrics = best.metrics
     if status != SolverStatus.ERROR and not metrics.feasible:
@@ -90,6 +96,9 @@ def _result(state: RunState, status: SolverStatus, message: str, candidates: lis
                                    f"{metrics.relative_violations.max():.3g}"])
         )
     total = time.perf_counter() - t_start
+    timings = {"setup_s": t_setup, "solve_s": t_solve, "finish_s": total - t_setup - t_solve, "total_s": total}
+    if state.first_feasible_s is not None:
+        timings["first_feasible_s"] = state.first_feasible_s
     return RefineResult(
         status=status,
         states=best.states,
@@ -98,7 +107,7 @@ def _result(state: RunState, status: SolverStatus, message: str, candidates: lis
         iterations=len(state.history),
         osqp_iterations=state.osqp_iterations,
         history=state.history,
-        timings={"setup_s": t_setup, "solve_s": t_solve, "finish_s": total - t_setup - t_solve, "total_s": total},
+        timings=timings,
         warm_started=warm,
         message=message,
         setups=state.setups,

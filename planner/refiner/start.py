@@ -61,7 +61,7 @@ def check_start(state: RunState, z: np.ndarray) -> StartCheck:
     vertex or finished plan may go straight to the final phase (`clear_start_final`)."""
     clear = None
     vertex, certified, held = state.vertex(z)
-    if vertex is not None and (plan := Candidate.of(state.problem.scenario, *vertex)).feasible:
+    if vertex is not None and (plan := state.offer(Candidate.of(state.problem.scenario, *vertex))).feasible:
         if certified:
             # Each agent's LP is solved exactly, the plan is clear of everything, and the multipliers certify
             # it: with no obstacle half-space held tight, no constraint left out binds, so this is the global
@@ -119,7 +119,10 @@ def first_iterate(state: RunState, z: np.ndarray, states: np.ndarray | None, ref
         state.history.append(IterationRecord(0, coarse.metrics.fuel, float("nan"), float("nan"), paid,
                                              f"coarse start from {origin}: T={coarse.controls.shape[1]}, "
                                              f"{coarse.iterations} iterations, {coarse.status.value}"))
-        return state.problem.to_z(*rollout(state.problem.scenario, u, state.problem.maps))
+        plan = rollout(state.problem.scenario, u, state.problem.maps)  # exact on the fine grid
+        if state.watched:
+            state.offer(Candidate.of(state.problem.scenario, *plan))
+        return state.problem.to_z(*plan)
     if states is not None or state.past_deadline():
         return z  # a warm start is a better point than the collision-free optimum; past the deadline, no solve
     return collision_free_optimum(state, z)
@@ -128,6 +131,8 @@ def first_iterate(state: RunState, z: np.ndarray, states: np.ndarray | None, ref
 def collision_free_optimum(state: RunState, z: np.ndarray) -> np.ndarray:
     """The collision-free optimum from z (one loose QP without collision rows), or z when that solve failed:
     lines that cross each other linearize badly."""
+    if not state.fits(state.qp.setup_estimate(Pattern.empty())):  # no setup that would end past the deadline
+        return z
     state.qp.setup(z, Pattern.empty(), state.margin)
     res = state.solve()
     if res.x is not None and np.all(np.isfinite(res.x)):

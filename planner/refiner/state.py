@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from planner.metrics import Metrics
 from planner.refiner.finish import finished_candidate
 from planner.refiner.pattern import grown_pattern
 from planner.refiner.problem import Problem
@@ -23,6 +24,8 @@ GRACE_MIN_S = 0.1
 OSQP_MIN_TIME_S = 1e-3  # OSQP reads a time_limit of 0 as none: a solve begun at the promise still gets a bound
 
 StopCheck = Callable[[], bool]  # asked between solves: True when the caller wants the run to stop now
+# Called once, with the run's first feasible plan (states (N, T+1, nx), controls (N, T, nu), its metrics).
+FeasibleCallback = Callable[[np.ndarray, np.ndarray, Metrics], None]
 
 
 @dataclass
@@ -31,7 +34,9 @@ class RunState:
     distances (the final phase widens it for its last repair); deadline: perf_counter time of the time limit;
     promise: perf_counter time the run must have returned by (`GRACE_SHARE`); should_stop: the caller's request
     to stop (checked where the deadline is); history: one record per solve; coarse_setups, coarse_iterations:
-    what the coarse stage's own runs spent; late: whether the final phase stopped at the deadline."""
+    what the coarse stage's own runs spent; late: whether the final phase stopped at the deadline;
+    on_feasible: the caller's callback for the first feasible plan (`offer`); first_feasible_s: when the run
+    found it (seconds from t_start); best: the feasible candidate with least fuel offered so far."""
 
     problem: Problem
     qp: QP
@@ -43,16 +48,41 @@ class RunState:
     coarse_setups: int = 0
     coarse_iterations: int = 0
     late: bool = False
+    t_start: float = 0.0
+    on_feasible: FeasibleCallback | None = None
+    first_feasible_s: float | None = None
+    best: Candidate | None = None
+    candidate_s: float = 0.0  # how long finishing the last candidate took
 
     @classmethod
-    def begin(cls, problem: Problem, t_start: float, should_stop: StopCheck | None = None) -> RunState:
+    def begin(cls, problem: Problem, t_start: float, should_stop: StopCheck | None = None,
+              on_feasible: FeasibleCallback | None = None) -> RunState:
         """The state at the start of a run begun at perf_counter time t_start: the one place it is reset."""
         limit = problem.settings.time_limit_s
         deadline = promise = None
         if limit is not None:
             deadline = t_start + limit
             promise = deadline + max(GRACE_SHARE * limit, GRACE_MIN_S)
-        return cls(problem, QP(problem), problem.settings.pattern.collision_margin, deadline, promise, should_stop)
+        return cls(problem, QP(problem), problem.settings.pattern.collision_margin, deadline, promise, should_stop,
+                   t_start=t_start, on_feasible=on_feasible)
+
+    @property
+    def watched(self) -> bool:
+        """Whether early plans are worth finishing: someone waits for the first feasible plan, or the run may stop
+        at a time limit (and should then return the best feasible plan found so far)."""
+        return self.on_feasible is not None or self.deadline is not None or self.should_stop is not None
+
+    def offer(self, candidate: Candidate) -> Candidate:
+        """Note a finished candidate: the first feasible one goes to `on_feasible`, and the feasible one with least
+        fuel is kept (`best`). Returns the candidate."""
+        if candidate.feasible:
+            if self.first_feasible_s is None:
+                self.first_feasible_s = time.perf_counter() - self.t_start
+                if self.on_feasible is not None:
+                    self.on_feasible(candidate.states, candidate.controls, candidate.metrics)
+            if self.best is None or candidate.metrics.fuel < self.best.metrics.fuel:
+                self.best = candidate
+        return candidate
 
     @property
     def setups(self) -> int:
@@ -72,17 +102,21 @@ class RunState:
         """Whether the caller asked the run to stop (`should_stop`)."""
         return self.should_stop is not None and bool(self.should_stop())
 
-    def past_promise(self) -> bool:
-        """Whether the run must return now: past the time limit's promise, or asked to stop."""
-        if self.promise is not None and time.perf_counter() > self.promise:
-            return True
-        return self.stopped()
+    def fits(self, seconds: float, until_promise: bool = False) -> bool:
+        """Whether work that cannot be interrupted (a setup, a refactorization, finishing a plan) and takes about
+        `seconds` ends before the deadline (until_promise: before the promise); always true without a time
+        limit, false once the caller asked the run to stop."""
+        end = self.promise if until_promise else self.deadline
+        if end is not None and time.perf_counter() + seconds > end:
+            return False
+        return not self.stopped()
 
     def stop_message(self) -> str:
-        """Why the run stopped early: its time limit, or the caller's request."""
-        if self.deadline is not None and time.perf_counter() > self.deadline:
-            return f"stopped after {self.problem.settings.time_limit_s} s"
-        return "stopped on request"
+        """Why the run stopped early: the caller's request, or its time limit (reached, or too near for the next
+        piece of work that cannot be interrupted)."""
+        if self.stopped():
+            return "stopped on request"
+        return f"stopped after {self.problem.settings.time_limit_s} s"
 
     def solve(self, until_promise: bool = False):
         """One OSQP solve (`QP.solve`), bounded by OSQP's own time_limit at the deadline (until_promise: at the
@@ -94,9 +128,14 @@ class RunState:
 
     def candidate(self, z: np.ndarray) -> Candidate:
         """The finished (and, for a small overlap, repaired) plan of QP iterate z, scored."""
+        t0 = time.perf_counter()
         p = self.problem
         _, controls = p.from_z(z)
-        return finished_candidate(p.scenario, controls, p.settings.final.repair_limit, p.maps, p.scaling.state)
+        try:
+            return self.offer(finished_candidate(p.scenario, controls, p.settings.final.repair_limit, p.maps,
+                                                 p.scaling.state))
+        finally:
+            self.candidate_s = time.perf_counter() - t0
 
     def vertex(self, z: np.ndarray) -> VertexPlan:
         """The vertex plan near QP iterate z and its certificate (`VertexSearch.plan`)."""
@@ -107,6 +146,6 @@ class RunState:
         """If pairs outside the pattern came close in z, the QP set up again with them (`grown_pattern`):
         (the iterate for the pattern now, whether it grew)."""
         pattern = grown_pattern(self.problem, self.qp.pattern, z)
-        if pattern is None:
+        if pattern is None or not self.fits(self.qp.refactor_s):  # no setup that would end past the deadline
             return z, False
         return self.qp.repattern(z, pattern, self.margin), True
