@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.optimize import linprog
+from highspy import _core  # the core class: highspy.Highs logs a banner to stdout before output_flag can be set
 from scipy.spatial import cKDTree
 
 from planner.dynamics import HorizonMaps, horizon_maps
@@ -41,8 +41,13 @@ FUEL_DECREASE = 1e-9  # a round must lower the fuel by at least this (relative) 
 SETTLED = 1e-5  # a round that lowered the fuel by less than this (relative) is the last: the next gains less still
 ROUNDS = 20  # linearizations at most: small plans settle in a few, crowded swarms and long CWH horizons in many more
 CUT_ROUNDS = 4  # pairs outside the buffer that come closer than d: their rows join, this many times at most
-HIGHS_TOLERANCE = 1e-9  # HiGHS's primal and dual feasibility tolerances, on rows in units of the state scale
-HIGHS_PRESOLVE = False  # these LPs have no redundant rows or fixed columns to remove; presolve costs a solve's time
+HIGHS_OPTIONS = {
+    "output_flag": False,  # silent: the library never writes to stdout
+    "presolve": "off",  # these LPs have no redundant rows or fixed columns to remove; presolve costs a solve's time
+    "primal_feasibility_tolerance": 1e-9,  # on rows in units of the state scale: far inside evaluate's tolerance
+    "dual_feasibility_tolerance": 1e-9,  # optimal to the same digits
+}
+COLUMNWISE, MINIMIZE = 1, 1  # HiGHS's codes for a column-wise matrix and for minimization
 
 
 @dataclass(frozen=True)
@@ -154,45 +159,108 @@ def _half_spaces(scenario: Scenario, maps: HorizonMaps, states: np.ndarray, pair
     return m, np.concatenate(rhs) / length
 
 
+class FuelLP:
+    """One scenario's condensed fuel LP in HiGHS: the terminal rows x(T) = goal, fixed, and the half-space rows
+    of each `solve`. Columns w+ and w- in [0, 1] per control (u = u_max (w+ - w-)), cost their sum; rows in
+    units of the state scale. The optimal basis of each solve warm-starts the next: rows are matched by their
+    pair, new rows enter basic, so a relinearized LP (whose rows barely move) and a solve with rows added by
+    constraint generation take a few dual simplex iterations instead of a solve from scratch."""
+
+    def __init__(self, scenario: Scenario, maps: HorizonMaps | None = None):
+        s = self.scenario = scenario
+        self.maps = horizon_maps(s) if maps is None else maps
+        self.scale = state_scale(s)
+        g = sp.csr_matrix(self.maps.g / self.scale[:, None] * s.u_max)  # (nx, T*nu): scaled controls -> scaled x(T)
+        eq = sp.kron(sp.identity(s.n_agents, format="csr"), g, format="csr")
+        self.eq = sp.hstack([eq, -eq], format="csr")  # (N*nx, 2*N*T*nu)
+        self.eq_rhs = ((s.goals - s.starts @ self.maps.a_t.T) / self.scale).ravel()
+        self.n_cols = self.eq.shape[1]
+        self._basis: tuple | None = None  # statuses of the columns, terminal rows and half-space rows; their keys, sorted
+
+    def solve(self, states: np.ndarray, pairs: NearPairs, margin: float = HALF_SPACE_MARGIN
+              ) -> tuple[np.ndarray | None, str]:
+        """The least-fuel controls (N, T, nu) with |u| <= u_max, each x(T) on its goal and the half-spaces of
+        pairs linearized at states (N, T+1, nx), their required distances raised by the relative margin.
+        Returns (controls or None, HiGHS's model status)."""
+        s = self.scenario
+        spaces = _half_spaces(s, self.maps, states, pairs, margin, float(self.scale[0]))
+        if spaces is None:
+            return None, "coincident"
+        m, rhs = spaces
+        m = sp.hstack([m, -m], format="csr") * s.u_max
+        a = sp.vstack([self.eq, m], format="csc")
+        lower = np.concatenate([self.eq_rhs, rhs])
+        upper = np.concatenate([self.eq_rhs, np.full(len(rhs), np.inf)])
+        h = _core._Highs()
+        for option, value in HIGHS_OPTIONS.items():
+            h.setOptionValue(option, value)
+        h.passModel(self.n_cols, a.shape[0], a.nnz, COLUMNWISE, MINIMIZE, 0.0, np.ones(self.n_cols),
+                    np.zeros(self.n_cols), np.ones(self.n_cols), lower, upper, a.indptr.astype(np.int32),
+                    a.indices.astype(np.int32), a.data, np.zeros(self.n_cols, dtype=np.int32))
+        keys = _row_keys(s, pairs)
+        self._warm_start(h, keys)
+        h.run()
+        status = h.getModelStatus()
+        if status != _core.HighsModelStatus.kOptimal:
+            self._basis = None
+            return None, h.modelStatusToString(status)
+        basis = h.getBasis()
+        rows = np.array(basis.row_status, dtype=object)
+        order = np.argsort(keys, kind="stable")
+        self._basis = (basis.col_status, rows[: len(self.eq_rhs)], rows[len(self.eq_rhs) :][order], keys[order])
+        x = np.asarray(h.getSolution().col_value)
+        w = x[: self.n_cols // 2] - x[self.n_cols // 2 :]
+        return (np.clip(w, -1.0, 1.0) * s.u_max).reshape(s.n_agents, s.horizon, s.nu), h.modelStatusToString(status)
+
+    def _warm_start(self, h, keys: np.ndarray) -> None:
+        """Give h the last solve's basis: its column statuses, the statuses of the rows whose pairs it had, the
+        others basic. A basis whose count of basic variables no longer matches the rows (a nonbasic row was
+        dropped) is not given: the solve starts from scratch."""
+        if self._basis is None:
+            return
+        cols, eq_rows, rows, old_keys = self._basis
+        basic = _core.HighsBasisStatus.kBasic
+        status = np.full(len(keys), basic, dtype=object)
+        where = np.minimum(np.searchsorted(old_keys, keys), max(len(old_keys) - 1, 0))
+        found = old_keys[where] == keys if len(old_keys) else np.zeros(len(keys), dtype=bool)
+        status[found] = rows[where[found]]
+        row_status = np.concatenate([eq_rows, status])
+        n_basic = int(np.sum(np.array(cols, dtype=object) == basic)) + int(np.sum(row_status == basic))
+        if n_basic != len(row_status):
+            return
+        b = _core.HighsBasis()
+        b.col_status, b.row_status, b.valid = cols, list(row_status), True
+        h.setBasis(b)
+
+
+def _row_keys(scenario: Scenario, pairs: NearPairs) -> np.ndarray:
+    """(K+L,) int64 codes of the half-space rows, in row order: (kind, i, j or m, t), agents' rows first."""
+    s = scenario
+    others = max(s.n_agents, s.n_obstacles)
+    codes = [((kind * s.n_agents + rows[:, 0]) * others + rows[:, 1]) * (s.horizon + 1) + rows[:, 2]
+             for kind, rows in enumerate((pairs.agents.astype(np.int64), pairs.obstacles.astype(np.int64)))]
+    return np.concatenate(codes)
+
+
 def linearized_lp(scenario: Scenario, states: np.ndarray, pairs: NearPairs, margin: float = HALF_SPACE_MARGIN,
                   maps: HorizonMaps | None = None) -> tuple[np.ndarray | None, str]:
-    """The least-fuel controls (N, T, nu) with |u| <= u_max, x(T) = goal for each agent, and the half-spaces of
-    pairs linearized at states (N, T+1, nx), their required distances raised by the relative margin; solved
-    exactly by HiGHS. Returns (controls or None, HiGHS's message)."""
-    s = scenario
-    maps = horizon_maps(s) if maps is None else maps
-    scale = state_scale(s)
-    n_u = s.horizon * s.nu
-    spaces = _half_spaces(s, maps, states, pairs, margin, float(scale[0]))
-    if spaces is None:
-        return None, "coincident"
-    m, rhs = spaces
-    g = sp.csr_matrix(maps.g / scale[:, None] * s.u_max)  # (nx, T*nu): scaled controls -> scaled x(T)
-    eq = sp.kron(sp.identity(s.n_agents, format="csr"), g, format="csr")
-    eq_rhs = ((s.goals - s.starts @ maps.a_t.T) / scale).ravel()
-    m = m * s.u_max
-    res = linprog(np.ones(2 * s.n_agents * n_u), A_ub=sp.hstack([-m, m], format="csr"), b_ub=-rhs,
-                  A_eq=sp.hstack([eq, -eq], format="csr"), b_eq=eq_rhs, bounds=(0.0, 1.0), method="highs",
-                  options={"presolve": HIGHS_PRESOLVE, "primal_feasibility_tolerance": HIGHS_TOLERANCE,
-                           "dual_feasibility_tolerance": HIGHS_TOLERANCE})
-    if res.status != 0:
-        return None, res.message
-    w = res.x[: s.n_agents * n_u] - res.x[s.n_agents * n_u :]
-    u = np.clip(w, -1.0, 1.0) * s.u_max
-    return u.reshape(s.n_agents, s.horizon, s.nu), res.message
+    """`FuelLP.solve` once, from scratch: the least-fuel controls (N, T, nu) of the LP linearized at states
+    (N, T+1, nx) with the half-spaces of pairs, or None, and HiGHS's model status."""
+    return FuelLP(scenario, maps).solve(states, pairs, margin)
 
 
-def _polish_round(scenario: Scenario, maps: HorizonMaps, states: np.ndarray, buffer: float, margin: float
+def _polish_round(lp: FuelLP, states: np.ndarray, buffer: float, margin: float
                   ) -> tuple[np.ndarray | None, np.ndarray | None, int, int, str]:
     """One linearization at states (N, T+1, nx): the LP's plan (states, controls), or (None, None), with the
     LPs solved, the rows of the last and its status. Pairs outside the buffer that the solution brings closer
     than their required distance join the rows (normals at states) and the LP is solved again."""
+    scenario = lp.scenario
     pairs = near_pairs(scenario, states, 1 + buffer)
     for solves in range(1, CUT_ROUNDS + 2):
-        controls, status = linearized_lp(scenario, states, pairs, margin, maps)
+        controls, status = lp.solve(states, pairs, margin)
         if controls is None:
             return None, None, solves, pairs.size, status
-        new = rollout(scenario, controls, maps)[0]
+        new = rollout(scenario, controls, lp.maps)[0]
         close = near_pairs(scenario, new, 1.0)
         grown = pairs.union(close)
         if grown.size == pairs.size:
@@ -210,7 +278,7 @@ def polish_plan(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *,
     SETTLED is the last. deadline: a `time.perf_counter()` reading after which no further LP starts (status
     "time_limit" when none did; one LP is not interrupted). A round's plan replaces the one before only when it is feasible by
     `evaluate` and has less fuel (any feasible plan replaces an infeasible given one). See `PolishResult`."""
-    maps = horizon_maps(scenario)
+    lp = FuelLP(scenario)
     given = evaluate(scenario, states, controls)
     best, best_metrics, base = None, given, states
     done = solves = rows = 0
@@ -219,7 +287,7 @@ def polish_plan(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *,
         if deadline is not None and time.perf_counter() > deadline:
             status = status if done else "time_limit"
             break
-        new_states, new_controls, n_solves, rows, lp_status = _polish_round(scenario, maps, base, buffer, margin)
+        new_states, new_controls, n_solves, rows, lp_status = _polish_round(lp, base, buffer, margin)
         solves += n_solves
         if new_states is None:
             status = status if done else lp_status
