@@ -176,6 +176,7 @@ class FuelLP:
         self.eq_rhs = ((s.goals - s.starts @ self.maps.a_t.T) / self.scale).ravel()
         self.n_cols = self.eq.shape[1]
         self._basis: tuple | None = None  # statuses of the columns, terminal rows and half-space rows; their keys, sorted
+        self.iterations = 0  # simplex iterations of the last solve
 
     def solve(self, states: np.ndarray, pairs: NearPairs, margin: float = HALF_SPACE_MARGIN
               ) -> tuple[np.ndarray | None, str]:
@@ -200,7 +201,7 @@ class FuelLP:
         keys = _row_keys(s, pairs)
         self._warm_start(h, keys)
         h.run()
-        status = h.getModelStatus()
+        status, self.iterations = h.getModelStatus(), int(h.getInfo().simplex_iteration_count)
         if status != _core.HighsModelStatus.kOptimal:
             self._basis = None
             return None, h.modelStatusToString(status)

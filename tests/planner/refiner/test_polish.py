@@ -10,7 +10,15 @@ from planner import evaluate, refine, sample
 from planner.dynamics import horizon_maps
 from planner.metrics import state_scale
 from planner.refiner import rollout
-from planner.refiner.polish import HALF_SPACE_MARGIN, POLISH_BUFFER, linearized_lp, near_pairs, polish, polish_plan
+from planner.refiner.polish import (
+    HALF_SPACE_MARGIN,
+    POLISH_BUFFER,
+    FuelLP,
+    linearized_lp,
+    near_pairs,
+    polish,
+    polish_plan,
+)
 
 from .scenarios import rest_to_rest
 
@@ -56,6 +64,22 @@ def test_linearized_lp_matches_cvxpy_on_the_same_half_spaces(refined_di2d10):
                                                         solver="CLARABEL", margin=HALF_SPACE_MARGIN)
     assert status == "optimal"
     assert np.abs(controls).sum() * s.dt == pytest.approx(fuel_cvxpy, rel=1e-6)
+
+
+def test_warm_started_lp_reaches_the_optimum_of_a_cold_solve(refined_di2d10):
+    s, states, _ = refined_di2d10
+    lp = FuelLP(s)
+    first, _ = lp.solve(states, near_pairs(s, states, 1 + POLISH_BUFFER))
+    from_scratch = lp.iterations
+    again, _ = lp.solve(states, near_pairs(s, states, 1 + POLISH_BUFFER))
+    assert from_scratch > 0 and lp.iterations == 0  # the same LP from its own optimal basis: nothing to do
+    np.testing.assert_allclose(again, first, rtol=0, atol=1e-12)
+    moved = rollout(s, first)[0]  # relinearized at the first solution: other normals, other pairs
+    pairs = near_pairs(s, moved, 1 + POLISH_BUFFER)
+    warm, status = lp.solve(moved, pairs)
+    cold, _ = linearized_lp(s, moved, pairs)
+    assert status == "Optimal"
+    assert np.abs(warm).sum() == pytest.approx(np.abs(cold).sum(), rel=1e-9)
 
 
 def test_polished_plan_is_exact_bounded_feasible_and_cheaper(refined_di2d10):
