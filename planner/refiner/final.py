@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from planner.refiner.polish import polish_plan
 from planner.refiner.result import Candidate, IterationRecord
 from planner.refiner.state import RunState
 
@@ -31,8 +32,14 @@ def best_candidate(candidates: list[Candidate]) -> Candidate:
 
 def final_phase(state: RunState, z: np.ndarray, warm: bool) -> list[Candidate]:
     """The final phase from iterate z (`_proximal_solves`), then a vertex of the last iterate and, when no
-    candidate is feasible, the wider-margin repair solve. Returns every finished candidate."""
+    candidate is feasible, the wider-margin repair solve. Returns every finished candidate. A swarm larger than
+    `FinalSettings.lp_above` with collision rows finishes by exact LP rounds instead (`_lp_rounds`) when they
+    give a feasible plan."""
     qp = state.qp
+    if qp.k_rows and state.problem.scenario.n_agents > state.problem.settings.final.lp_above:
+        lp = _lp_rounds(state, z)
+        if lp:
+            return lp
     candidates, extra, z, vertex_of = _proximal_solves(state, z, warm)
     if qp.k_rows and vertex_of is not z and not state.past_deadline():
         vertex = state.vertex(z).plan
@@ -121,3 +128,18 @@ def _wider_margin_solve(state: RunState, candidates: list[Candidate]) -> None:
         candidates.append(state.candidate(res.x))
         state.history.append(IterationRecord(len(state.history) + 1, p.fuel(res.x), p.max_slack(res.x), float("nan"),
                                              res.info.iter, f"{res.info.status} (repair, wider margin)"))
+
+
+def _lp_rounds(state: RunState, z: np.ndarray) -> list[Candidate]:
+    """The loop's finished plan, then the plans of `polish_plan` from it: the fuel LP linearized at the plan and
+    solved exactly (HiGHS), relinearized until the fuel settles. Each LP's solution is feasible by
+    construction, and the last one is a KKT point of the problem. Empty when no feasible plan came of it."""
+    p = state.problem
+    start = state.candidate(z)
+    result = polish_plan(p.scenario, start.states, start.controls, deadline=state.deadline)
+    state.history.append(IterationRecord(len(state.history) + 1, result.fuel, 0.0, float("nan"), 0,
+                                         f"exact LP rounds: {result.rounds} ({result.status})"))
+    candidates = [start]
+    if result.states is not None:
+        candidates.append(state.offer(Candidate.of(p.scenario, result.states, result.controls)))
+    return candidates if any(c.feasible for c in candidates) else []

@@ -53,6 +53,9 @@ class FinalSettings:
     convex_fuel_tol: float = 1e-6  # ... without them, where the limit is an LP optimum worth getting exactly
     eps_exact: float = 1e-5  # OSQP tolerance of the wider-margin repair solve and of `solve_subproblem`
     repair_limit: float = 1e-2  # finished plans that overlap by at most this (relative) are repaired (`finish.repair`)
+    # Swarms larger than this finish by exact LP rounds (HiGHS) instead of proximal ADMM solves: each LP's plan is
+    # exactly feasible and the rounds reach the local optimum, where ADMM's solves settle slowly at this size.
+    lp_above: int = 50
 
 
 @dataclass(frozen=True)
