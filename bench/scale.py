@@ -11,7 +11,7 @@ Every run is its own process (peak RSS is per process). With --baseline DIR (a c
 `git worktree add /tmp/base <commit>`), the same scenarios are also refined by that code, each run next to
 ours (interleaved), up to the sizes in --baseline-max.
 
-    python bench/scale.py [--seeds 3] [--large 500 --large-seeds 1]
+    python bench/scale.py [--seeds 3] [--large 2d=500 pro=100 --large-seeds 1]
                           [--sizes 2d=10,20,50,100,200,500,1000 pro=10,20,50,100]
                           [--limits 0.2 1 5] [--limit-cases 2d=50,100,200,500 pro=50]
                           [--baseline DIR] [--baseline-max 2d=200 pro=50] [--timeout 600] [--out FILE]
@@ -119,7 +119,7 @@ def main() -> None:
     ap.add_argument("--limit", type=float, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--watch", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--large", type=int, default=None, help="sizes from this many agents up run --large-seeds seeds")
+    ap.add_argument("--large", nargs="*", default=[], help="per family, the size from which on --large-seeds seeds run")
     ap.add_argument("--large-seeds", type=int, default=1)
     ap.add_argument("--sizes", nargs="*", default=["2d=10,20,50,100,200,500,1000", "pro=10,20,50,100"])
     ap.add_argument("--limits", nargs="*", type=float, default=[0.2, 1.0, 5.0])
@@ -139,6 +139,7 @@ def main() -> None:
     sizes, limit_cases = parse_sizes(args.sizes), parse_sizes(args.limit_cases)
     base_max = {k: v[0] for k, v in parse_sizes(args.baseline_max).items()}
     ref_max = {k: v[0] for k, v in parse_sizes(args.reference_max).items()}
+    large = {k: v[0] for k, v in parse_sizes(args.large).items()}
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     result = {"machine": f"{cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()}",
               "date": datetime.now(UTC).isoformat(timespec="seconds"), "commit": commit,
@@ -150,7 +151,7 @@ def main() -> None:
         for key, ns in sizes.items():
             for n in ns:
                 ours, base = [], []
-                seeds = args.large_seeds if args.large is not None and n >= args.large else args.seeds
+                seeds = args.large_seeds if n >= large.get(key, n + 1) else args.seeds
                 for seed in range(seeds):
                     path = scenario_file(tmp, key, n, seed)
                     ours.append({"seed": seed, **run_one(ROOT, path, None, args.timeout)})

@@ -365,6 +365,51 @@ def table_soak() -> str:
     return plans + "\n" + why + latency + "\n" + summary + _sources([_source(path, doc)]) + "\n"
 
 
+def _scale_cell(summary: dict[str, Any] | None) -> str:
+    """Median seconds, then feasible/runs (and killed runs) of one bench/scale.py summary."""
+    if not summary:
+        return "–"
+    wall = _g(summary["wall_s"]) if summary["wall_s"] is not None else "–"
+    killed = summary["runs"] - summary["finished"]
+    return f"{wall} ({summary['feasible']}/{summary['runs']}{f', {killed} killed' if killed else ''})"
+
+
+def table_scale() -> str:
+    path = RESULTS / "scale.json"
+    doc = _load(path)
+    if not doc:
+        return _missing(path, "`python bench/scale.py`")
+    rows = []
+    for row in doc["size"]:
+        ours, base = row["ours"], row.get("baseline")
+        ratio = (f"{ours['wall_s'] / base['wall_s']:.2f}" if base and ours["wall_s"] and base["wall_s"] else "–")
+        fuel = (f"{ours['fuel'] / base['fuel']:.4f}" if base and ours["fuel"] and base["fuel"] else "–")
+        rows.append([row["family"], str(row["n_agents"]), _scale_cell(ours), _scale_cell(base), ratio, fuel,
+                     _g(ours["peak_rss_mb"]) if ours["peak_rss_mb"] else "–", ", ".join(ours["statuses"])])
+    header = ["family", "N", "s, median (feasible/runs)", "baseline s (feasible/runs)", "time / baseline",
+              "fuel / baseline", "peak RSS MB", "statuses"]
+    note = (f"Cold starts, medians over the seeds run (sizes from {doc.get('large')} on: {doc.get('large_seeds')} "
+            f"seed); a run past {_g(doc.get('timeout_s') or 0)} s is killed. Baseline: `{doc.get('baseline')}`, "
+            "each run next to ours.\n\n")
+    return _table(header, rows) + "\n" + note + _sources([_source(path, doc)]) + "\n"
+
+
+def table_time_limit() -> str:
+    path = RESULTS / "scale.json"
+    doc = _load(path)
+    if not doc or not doc.get("time_limit"):
+        return _missing(path, "`python bench/scale.py`")
+    rows = []
+    for row in doc["time_limit"]:
+        owed = f"{row['owed_and_feasible']}/{row['owed_feasible']}" if row["owed_feasible"] else "–"
+        rows.append([row["family"], str(row["n_agents"]), _g(row["limit_s"]), _g(row["promise_s"]),
+                     _g(row["max_wall_s"]) if row["max_wall_s"] is not None else "–",
+                     f"{row['within_promise']}/{len(row['runs'])}", f"{row['feasible']}/{len(row['runs'])}", owed])
+    header = ["family", "N", "limit s", "promise s", "slowest return s", "within promise", "feasible",
+              "feasible where owed (limit > 4x first feasible)"]
+    return _table(header, rows) + "\n" + _sources([_source(path, doc)]) + "\n"
+
+
 TABLES: dict[str, Callable[[], str]] = {
     "headline": table_headline,
     "solver": table_solver,
@@ -376,13 +421,15 @@ TABLES: dict[str, Callable[[], str]] = {
     "loadtest": table_loadtest,
     "container": table_container,
     "soak": table_soak,
+    "scale": table_scale,
+    "time-limit": table_time_limit,
 }
 
 # The tables each document must carry (more may be added anywhere with a marker pair).
 REQUIRED = {
     "README.md": ("headline",),
     "docs/benchmarks.md": ("solver", "hybrid", "service-latency", "service-breakdown", "service-throughput",
-                           "datagen", "loadtest", "container", "soak"),
+                           "datagen", "loadtest", "container", "soak", "scale", "time-limit"),
 }
 
 
