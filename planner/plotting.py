@@ -8,23 +8,72 @@ matplotlib.use("Agg")
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.collections import EllipseCollection  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.markers import MarkerStyle  # noqa: E402
+from matplotlib.path import Path  # noqa: E402
+from matplotlib.textpath import TextPath  # noqa: E402
 
 from planner.scenario import Scenario  # noqa: E402
 
+LABEL_SIZE_PT = 7  # font size of the S and F at each start and finish: small beside the safety circles
+COLOURS = 10  # tab10's colours, one per agent, repeating every ten agents
+
+
+def _agent_colors(n_agents: int) -> np.ndarray:
+    """RGBA (N, 4): agent i in tab10's colour i mod 10."""
+    return plt.cm.tab10(np.arange(n_agents) % COLOURS)
+
+
+def _colour_groups(paths: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    """paths (N, T+1, d) as one polyline per colour: (colour index, (points, d)), the paths of the agents of that
+    colour joined by a row of NaN, which ends one path and starts the next. One artist per colour instead of one
+    per agent keeps a swarm's figure a few artists at any N; up to ten agents each group is one agent."""
+    n, _, dim = paths.shape
+    gap = np.full((n, 1, dim), np.nan)
+    joined = np.concatenate([paths, gap], axis=1)
+    return [(k, joined[k::COLOURS].reshape(-1, dim)[:-1]) for k in range(min(n, COLOURS))]
+
+
+def _safety_circles(ax, points: np.ndarray, colors: np.ndarray, radius: float) -> None:
+    """One outlined circle of `radius` (data units) around each point (M, 2), in colours (M, 4), as a single
+    collection."""
+    ax.add_collection(EllipseCollection(2 * radius, 2 * radius, 0.0, units="xy", offsets=points,
+                                        offset_transform=ax.transData, facecolors="none", edgecolors=colors,
+                                        linewidths=0.4, alpha=0.5))
+    # A collection counts by its centres alone where a circle patch counts by its outline: in the axes' data
+    # limits and in the "best" legend place, which keeps clear of the circles. An invisible line through each
+    # circle's four extreme points (NaN between circles) gives both the circles' extents, at four points a
+    # circle where the patch's whole outline path would weigh on the legend search at every draw.
+    extremes = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0], [np.nan, np.nan]]) * radius
+    marks = (points[:, None, :] + extremes[None]).reshape(-1, 2)
+    ax.plot(marks[:, 0], marks[:, 1], visible=False)
+
+
+def _letter_marker(letter: str) -> tuple[MarkerStyle, float]:
+    """`letter` as a scatter marker and its size (points^2) drawing it as a LABEL_SIZE_PT text label centred on
+    the point would be: one scatter labels every agent's start (or finish) where a text per agent would cost a
+    layout each."""
+    glyph = TextPath((0, 0), letter, size=LABEL_SIZE_PT)
+    ink = glyph.get_extents()
+    line = TextPath((0, 0), "lp", size=LABEL_SIZE_PT).get_extents()  # the line box a text centres vertically
+    vertices = glyph.vertices - [(ink.x0 + ink.x1) / 2, (line.y0 + line.y1) / 2]
+    # A path marker is scaled to span its size across its largest coordinate: that span, squared, is the size.
+    return MarkerStyle(Path(vertices, glyph.codes)), float(2 * np.abs(vertices).max()) ** 2
+
 
 def _paths_2d(ax, scenario: Scenario, states: np.ndarray, style: str, label: str, circles: bool) -> None:
-    colors = plt.cm.tab10(np.arange(scenario.n_agents) % 10)
-    for i in range(scenario.n_agents):
-        p = states[i, :, :2]
-        ax.plot(p[:, 0], p[:, 1], style, color=colors[i], lw=1.2, label=label if i == 0 else None)
-        if circles:
-            for pt in p:
-                ax.add_patch(plt.Circle(pt, scenario.agent_radius, fill=False, color=colors[i], lw=0.4, alpha=0.5))
+    colors = _agent_colors(scenario.n_agents)
+    paths = states[..., :2]
+    for k, polyline in _colour_groups(paths):
+        ax.plot(polyline[:, 0], polyline[:, 1], style, color=colors[k], lw=1.2, label=label if k == 0 else None)
     if circles:
-        for i in range(scenario.n_agents):
-            ax.text(*states[i, 0, :2], "S", fontsize=7, ha="center", va="center")
-            ax.text(*states[i, -1, :2], "F", fontsize=7, ha="center", va="center")
+        steps = paths.shape[1]
+        _safety_circles(ax, paths.reshape(-1, 2), np.repeat(colors, steps, axis=0), scenario.agent_radius)
+        for letter, points in (("S", paths[:, 0]), ("F", paths[:, -1])):
+            marker, size = _letter_marker(letter)
+            ax.scatter(points[:, 0], points[:, 1], marker=marker, s=size, color=plt.rcParams["text.color"],
+                       linewidths=0, zorder=plt.Text.zorder)  # above the paths, where text is drawn
 
 
 def _obstacles(ax, scenario: Scenario) -> None:
@@ -44,15 +93,16 @@ def equal_limits(points: np.ndarray, margin: float) -> np.ndarray:
 
 
 def _paths_3d(ax3, scenario: Scenario, states: np.ndarray, guess_states: np.ndarray | None) -> None:
-    colors = plt.cm.tab10(np.arange(scenario.n_agents) % 10)
-    for i in range(scenario.n_agents):
-        p = states[i, :, :3]
-        ax3.plot(p[:, 0], p[:, 1], p[:, 2], color=colors[i])
-        ax3.scatter(*p[0], color=colors[i], marker="o", s=12)
-        ax3.scatter(*p[-1], color=colors[i], marker="s", s=12)
-        if guess_states is not None:
-            g = guess_states[i, :, :3]
-            ax3.plot(g[:, 0], g[:, 1], g[:, 2], "--", color=colors[i], lw=0.8)
+    colors = _agent_colors(scenario.n_agents)
+    paths = states[..., :3]
+    for k, polyline in _colour_groups(paths):
+        ax3.plot(*polyline.T, color=colors[k])
+    # Without depth shading: each start and goal keeps its agent's colour, as a lone point's marker would.
+    ax3.scatter(*paths[:, 0].T, color=colors, marker="o", s=12, depthshade=False)
+    ax3.scatter(*paths[:, -1].T, color=colors, marker="s", s=12, depthshade=False)
+    if guess_states is not None:
+        for k, polyline in _colour_groups(guess_states[..., :3]):
+            ax3.plot(*polyline.T, "--", color=colors[k], lw=0.8)
     shown = states[..., :3] if guess_states is None else np.concatenate([states[..., :3], guess_states[..., :3]])
     lims = equal_limits(shown, scenario.agent_radius)  # a safety radius around the paths, as in the x-y panel
     ax3.set_xlim(*lims[0])

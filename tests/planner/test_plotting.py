@@ -5,13 +5,16 @@ import io
 import matplotlib.pyplot as plt
 import numpy as np
 import pytest
+from matplotlib.collections import EllipseCollection
 from matplotlib.image import imread
 
-from planner import guess, sample
+from planner import guess, sample, sample_swarm
 from planner.guesses import interpolation, min_energy
 from planner.plotting import plot_plan, save_plan_png
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+SWARM = 1000  # agents of the large swarm figures
+COLOURS = 10  # tab10: agents share a colour, and a line, ten apart
 
 
 @pytest.fixture(autouse=True)
@@ -62,8 +65,8 @@ def test_2d_figures_have_one_equal_aspect_panel_with_every_path(head_on_swap):
     (ax,) = fig.axes
     assert ax.get_aspect() == 1.0
     assert fig._suptitle.get_text() == "swap"
-    plan_lines = [ln for ln in ax.get_lines() if ln.get_linestyle() == "-"]
-    assert len(plan_lines) == head_on_swap.n_agents
+    plan_lines = [ln for ln in ax.get_lines() if ln.get_linestyle() == "-" and ln.get_visible()]
+    assert len(plan_lines) == head_on_swap.n_agents  # one line per colour, and each agent of these two has its own
     np.testing.assert_allclose(plan_lines[0].get_xydata(), states[0, :, :2])
     assert ax.get_legend() is not None
 
@@ -76,3 +79,28 @@ def test_3d_figures_have_a_plane_and_a_3d_panel(single_cwh):
     assert space.name == "3d" and space.get_zlabel() == "z"
     xs, ys, zs = space.get_lines()[0].get_data_3d()
     np.testing.assert_allclose(np.stack([xs, ys, zs], 1), states[0, :, :3])
+
+
+@pytest.mark.parametrize("family", ["swarm-2d", "swarm-3d"])
+def test_a_thousand_agent_swarm_plan_renders(tmp_path, family):
+    s = sample_swarm(family, SWARM, 0)
+    states = interpolation(s)[0]
+    _assert_drawn_png(_render(tmp_path, s, states, states, title=family))
+
+
+def test_a_swarm_figure_is_a_few_artists_drawing_every_agent():
+    s = sample_swarm("swarm-2d", SWARM, 0)
+    states = interpolation(s)[0]
+    fig = plot_plan(s, states, states)
+    (ax,) = fig.axes
+    plan = [ln for ln in ax.get_lines() if ln.get_visible() and ln.get_marker() == "o"]
+    assert len(plan) == COLOURS and len(ax.get_lines()) <= 2 * COLOURS + 1 and not ax.texts
+    drawn = np.concatenate([ln.get_xydata() for ln in plan])
+    drawn = drawn[~np.isnan(drawn).any(axis=1)]
+    np.testing.assert_array_equal(np.unique(drawn, axis=0), np.unique(states[..., :2].reshape(-1, 2), axis=0))
+    (circles,) = [c for c in ax.collections if isinstance(c, EllipseCollection)]
+    np.testing.assert_array_equal(circles.get_offsets(), states[..., :2].reshape(-1, 2))  # a circle at every step
+    low, high = states[..., :2].min(axis=(0, 1)), states[..., :2].max(axis=(0, 1))
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    assert x0 < low[0] - s.agent_radius and y0 < low[1] - s.agent_radius  # the outermost circles inside the axes
+    assert x1 > high[0] + s.agent_radius and y1 > high[1] + s.agent_radius
