@@ -40,13 +40,16 @@ COINCIDENT = 1e-6  # centres closer than this times d have no meaningful directi
 FUEL_DECREASE = 1e-9  # a round must lower the fuel by at least this (relative) to replace the plan
 SETTLED = 1e-5  # a round that lowered the fuel by less than this (relative) is the last: the next gains less still
 ROUNDS = 20  # linearizations at most: small plans settle in a few, crowded swarms and long CWH horizons in many more
-CUT_ROUNDS = 4  # pairs outside the buffer that come closer than d: their rows join, this many times at most
+CUT_ROUNDS = 10  # pairs outside the buffer that come closer than d: their rows join, this many times at most (warm, cheap)
 HIGHS_OPTIONS = {
     "output_flag": False,  # silent: the library never writes to stdout
     "presolve": "off",  # these LPs have no redundant rows or fixed columns to remove; presolve costs a solve's time
     "primal_feasibility_tolerance": 1e-9,  # on rows in units of the state scale: far inside evaluate's tolerance
     "dual_feasibility_tolerance": 1e-9,  # optimal to the same digits
 }
+IPM_MAX_CONTROLS = 60  # a cold LP of agents with at most this many controls each (short horizons, sparse rows) ...
+IPM_MIN_AGENTS = 50  # ... and at least this many agents goes to HiGHS's interior-point method with crossover, far
+#                      faster there than the dual simplex, which wins on long horizons' dense rows and warm starts
 COLUMNWISE, MINIMIZE = 1, 1  # HiGHS's codes for a column-wise matrix and for minimization
 
 
@@ -195,6 +198,8 @@ class FuelLP:
         h = _core._Highs()
         for option, value in HIGHS_OPTIONS.items():
             h.setOptionValue(option, value)
+        cold_ipm = self._basis is None and s.horizon * s.nu <= IPM_MAX_CONTROLS and s.n_agents >= IPM_MIN_AGENTS
+        h.setOptionValue("solver", "ipm" if cold_ipm else "simplex")  # crossover (on by default) gives the basis
         h.passModel(self.n_cols, a.shape[0], a.nnz, COLUMNWISE, MINIMIZE, 0.0, np.ones(self.n_cols),
                     np.zeros(self.n_cols), np.ones(self.n_cols), lower, upper, a.indptr.astype(np.int32),
                     a.indices.astype(np.int32), a.data, np.zeros(self.n_cols, dtype=np.int32))

@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-from planner import evaluate, refine, sample
+from planner import evaluate, refine, sample, sample_swarm
 from planner.dynamics import horizon_maps
 from planner.metrics import state_scale
 from planner.refiner import rollout
@@ -80,6 +80,19 @@ def test_warm_started_lp_reaches_the_optimum_of_a_cold_solve(refined_di2d10):
     cold, _ = linearized_lp(s, moved, pairs)
     assert status == "Optimal"
     assert np.abs(warm).sum() == pytest.approx(np.abs(cold).sum(), rel=1e-9)
+
+
+def test_large_short_horizon_swarm_lp_matches_cvxpy():
+    # Fifty agents at T = 10: the cold LP goes to the interior-point method (and crossover), not the simplex.
+    s = sample_swarm("swarm-2d", 50, 3)
+    _, u = reference.lp_optimum(s)  # the collision-free optimum: overlapping pairs, each with a direction
+    states = rollout(s, u)[0]
+    pairs = near_pairs(s, states, 1 + POLISH_BUFFER)
+    controls, status = linearized_lp(s, states, pairs)
+    fuel_cvxpy, *_, cvxpy_status = reference.cvxpy_subproblem(s, states, pairs.agents, pairs.obstacles, prox=0.0,
+                                                              solver="CLARABEL", margin=HALF_SPACE_MARGIN)
+    assert status == "Optimal" and cvxpy_status == "optimal"
+    assert np.abs(controls).sum() * s.dt == pytest.approx(fuel_cvxpy, rel=1e-6)
 
 
 def test_polished_plan_is_exact_bounded_feasible_and_cheaper(refined_di2d10):
