@@ -31,6 +31,7 @@ import subprocess
 import time
 from pathlib import Path
 
+import cvxpy as cp
 import numpy as np
 
 from planner import FAMILIES, SWARM_FAMILIES, SolverStatus, evaluate, guess, refine, refine_start, sample, sample_swarm
@@ -70,8 +71,12 @@ def independent_check(scenario, states, fuel: float, iterations: int, solver: st
         pairs, obstacles = close_pairs(scenario, base, 1 + POLISH_BUFFER)
         plan = None
         for _ in range(CUTS + 1):
-            _, xs, us, status = cvxpy_subproblem(scenario, base, pairs, obstacles, prox=0.0, solver=solver, margin=0.0)
             solves += 1
+            try:
+                _, xs, us, status = cvxpy_subproblem(scenario, base, pairs, obstacles, prox=0.0, solver=solver,
+                                                     margin=0.0)
+            except cp.error.SolverError as exc:
+                xs, status = None, f"solver error: {exc}"
             if xs is None:
                 break
             rel = evaluate(scenario, xs, us).relative_violations
