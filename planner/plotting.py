@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import matplotlib
 
 matplotlib.use("Agg")
@@ -50,16 +52,23 @@ def _safety_circles(ax, points: np.ndarray, colors: np.ndarray, radius: float) -
     ax.plot(marks[:, 0], marks[:, 1], visible=False)
 
 
-def _letter_marker(letter: str) -> tuple[MarkerStyle, float]:
-    """`letter` as a scatter marker and its size (points^2) drawing it as a LABEL_SIZE_PT text label centred on
-    the point would be: one scatter labels every agent's start (or finish) where a text per agent would cost a
-    layout each."""
+@functools.cache
+def _letter_outline(letter: str) -> tuple[np.ndarray, np.ndarray, float]:
+    """The outline (vertices, codes) of `letter` placed as a LABEL_SIZE_PT text label centred on (0, 0) would
+    be, and the scatter size (points^2) that draws it at that font size; built once per letter."""
     glyph = TextPath((0, 0), letter, size=LABEL_SIZE_PT)
     ink = glyph.get_extents()
     line = TextPath((0, 0), "lp", size=LABEL_SIZE_PT).get_extents()  # the line box a text centres vertically
     vertices = glyph.vertices - [(ink.x0 + ink.x1) / 2, (line.y0 + line.y1) / 2]
     # A path marker is scaled to span its size across its largest coordinate: that span, squared, is the size.
-    return MarkerStyle(Path(vertices, glyph.codes)), float(2 * np.abs(vertices).max()) ** 2
+    return vertices, glyph.codes, float(2 * np.abs(vertices).max()) ** 2
+
+
+def _letter_marker(letter: str) -> tuple[MarkerStyle, float]:
+    """`letter` as a scatter marker and its size: one scatter labels every agent's start (or finish) where a
+    text per agent would cost a layout each."""
+    vertices, codes, size = _letter_outline(letter)
+    return MarkerStyle(Path(vertices, codes)), size
 
 
 def _paths_2d(ax, scenario: Scenario, states: np.ndarray, style: str, label: str, circles: bool) -> None:
