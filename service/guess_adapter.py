@@ -1,8 +1,9 @@
 """The service's side of the library's initial guess: load the models once, guess, and encode the guess.
 
-`planner.guesses` does the work (model choice, numpy inference, its own straight-line fallback for
-scenarios no model covers). The only case handled here is a model folder that failed to load at startup:
-the service is then not ready, and guesses are the straight line.
+`planner.guesses` does the work (model choice within each card's domain, numpy inference, the comparison
+with the straight line by the exact metrics, and the straight-line fallback, with its `reason`). The only
+case handled here is a model folder that failed to load at startup: the service is then not ready, and
+guesses are the straight line.
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ from planner.learning.model import CARD, WEIGHTS
 
 MLP = "mlp"  # Guess.source of a network's guess
 INTERPOLATION = "interpolation"  # Guess.source of the straight-line fallback
-NOT_LOADED = "the guess models did not load; straight-line interpolation"
+NOT_LOADED_REASON = "the guess models did not load"
+NOT_LOADED = f"{NOT_LOADED_REASON}; straight-line interpolation"
 log = logging.getLogger("service")
 
 INTERPOLATION_CARD = {
@@ -29,7 +31,8 @@ INTERPOLATION_CARD = {
     "family": "all",
     "role": "fallback",
     "description": "straight line from start to goal, least-squares controls (planner.guesses.interpolation); "
-    "used for scenarios that no loaded model covers",
+    "used for scenarios that no loaded model serves (none matches, or the scenario lies outside its domain) and "
+    "where the network's plan is worse by the exact metrics",
 }
 
 
@@ -74,13 +77,14 @@ def make_guess(scenario: Scenario, models: LoadedModels | None) -> Guess:
     states, controls = interpolation(scenario)
     latency_ms = (time.perf_counter() - t0) * 1e3
     return Guess(INTERPOLATION, None, None, states, controls, evaluate(scenario, states, controls), latency_ms,
-                 NOT_LOADED)
+                 NOT_LOADED, NOT_LOADED_REASON)
 
 
 def guess_document(g: Guess) -> dict[str, Any]:
     """The JSON-ready guess section of an answer (numpy arrays, encoded by `service.jsonio`)."""
     return {"source": g.source, "states": g.states, "controls": g.controls, "metrics": g.metrics.to_dict(),
-            "latency_ms": g.latency_ms, "family": g.family, "model": g.model, "message": g.message}
+            "latency_ms": g.latency_ms, "family": g.family, "model": g.model, "message": g.message,
+            "reason": g.reason}
 
 
 def guess_from_document(scenario: Scenario, doc: dict[str, Any]) -> Guess:
@@ -88,4 +92,5 @@ def guess_from_document(scenario: Scenario, doc: dict[str, Any]) -> Guess:
     states = np.asarray(doc["states"], dtype=float)
     controls = np.asarray(doc["controls"], dtype=float)
     return Guess(doc["source"], doc.get("family"), doc.get("model"), states, controls,
-                 evaluate(scenario, states, controls), float(doc.get("latency_ms") or 0.0), doc.get("message") or "")
+                 evaluate(scenario, states, controls), float(doc.get("latency_ms") or 0.0), doc.get("message") or "",
+                 doc.get("reason") or "")

@@ -1,7 +1,9 @@
 """The model card (card.json beside model.safetensors): what a model is, what it was trained on, how it scores.
 
-`model_card` writes the description at training time; `annotate` records the model's metrics on its family's
-committed test split, which the tests check the shipped weights against.
+`model_card` writes the description at training time, with the model's domain (the ranges of its family's
+sampler, `planner.learning.domain`: `guess` serves only scenarios inside them); `annotate` records the model's
+metrics on its family's committed test split, which the tests check the shipped weights against;
+`annotate_domains` (re)writes the domains of existing cards.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from pathlib import Path
 
 from planner.guesses import DEFAULT_MODEL_DIR
 from planner.learning import datagen
+from planner.learning.domain import DOMAIN_SEEDS, family_domain
 from planner.learning.evaluation import evaluate_split
 from planner.learning.features import feature_layout
 from planner.learning.model import CARD, load
@@ -100,6 +103,7 @@ def model_card(family: str, sig: dict, options: dict, shapes: dict, norm: dict, 
         },
         "training": _training_section(options, hist),
         "data": _data_section(options, data["reports"], data["size"], data["sizes"]),
+        "domain": family_domain(family),
         "code_version": datagen.git_commit(),
         "command": options["command"],
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
@@ -143,3 +147,19 @@ def annotate(model_path: str | Path, split_path: str | Path | None = None) -> di
 def annotate_all(model_dir: str | Path = DEFAULT_MODEL_DIR) -> None:
     for card in sorted(Path(model_dir).glob(f"*/{CARD}")):
         annotate(card.parent)
+
+
+def annotate_domains(model_dir: str | Path = DEFAULT_MODEL_DIR, seeds: int = DOMAIN_SEEDS) -> dict[str, dict]:
+    """Write each card's `domain` (its family's, `family_domain`) into the cards under model_dir, keeping every
+    other field; returns {model name: domain}. Re-creates the shipped cards' domains:
+    `python -c "from planner.learning.card import annotate_domains; annotate_domains()"`."""
+    domains: dict[str, dict] = {}
+    written = {}
+    for path in sorted(Path(model_dir).glob(f"*/{CARD}")):
+        card = json.loads(path.read_text())
+        if card["family"] not in domains:
+            domains[card["family"]] = family_domain(card["family"], seeds)
+        card["domain"] = domains[card["family"]]
+        write_card(path.parent, card)
+        written[card["name"]] = card["domain"]
+    return written

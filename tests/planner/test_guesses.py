@@ -1,10 +1,25 @@
 """Initial iterates: the learned guess, its fallback, the straight line and the minimum-energy transfer."""
 
+import json
+import shutil
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from planner import Guess, evaluate, guess, load_scenario, sample
-from planner.guesses import controls_from_states, interpolation, load_models, min_energy, model_infos, single_thread
+from planner.guesses import (
+    controls_from_states,
+    find_model,
+    interpolation,
+    load_models,
+    min_energy,
+    model_infos,
+    rank,
+    single_thread,
+)
+from planner.learning.features import features
+from planner.refiner.finish import finish
 from tests.cases import exact_rollout, lstsq_controls
 
 DEFAULT_MODELS = {"di2d-1": "di2d-1", "di2d-10": "di2d-10-100k", "pro-1": "pro-1", "pro-10": "pro-10-joint"}
@@ -15,49 +30,78 @@ def learned(sampled):
     return sampled, guess(sampled)
 
 
-def test_every_shipped_family_gets_its_default_network(learned, family):
+def _finished_network_plan(s, name=None):
+    return _finished_network_plan_in(s, None, name)
+
+
+def _finished_network_plan_in(s, model_dir, name=None):
+    """The served model's plan for s, finished exactly, computed here from the model's own controls (with one
+    BLAS thread, as `guess` computes it: the same sums in the same order)."""
+    m = find_model(s, model_dir, name)
+    with single_thread():
+        _, controls = m.predict(features(s)[None])
+        states, controls = finish(s, controls[0])
+    states[:, -1] = s.goals
+    return states, controls
+
+
+def test_every_shipped_family_is_served_by_its_default_network(sampled, family):
+    assert find_model(sampled).name == DEFAULT_MODELS[family]
+
+
+def test_the_guess_is_the_better_of_the_finished_network_plan_and_the_straight_line(learned, family):
     s, g = learned
-    assert isinstance(g, Guess)
-    assert (g.source, g.family, g.model) == ("mlp", family, DEFAULT_MODELS[family])
+    states, controls = _finished_network_plan(s)
+    network, line = evaluate(s, states, controls), evaluate(s, *interpolation(s))
     assert g.states.shape == (s.n_agents, s.horizon + 1, s.nx) and g.controls.shape == (s.n_agents, s.horizon, s.nu)
-    assert g.latency_ms >= 0 and g.message == ""
+    assert isinstance(g, Guess) and g.latency_ms >= 0
+    if rank(network) <= rank(line):
+        assert (g.source, g.family, g.model, g.reason, g.message) == ("mlp", family, DEFAULT_MODELS[family], "", "")
+        np.testing.assert_array_equal(g.states, states)
+        np.testing.assert_array_equal(g.controls, controls)
+    else:
+        _assert_is_interpolation(s, g)
+        assert g.reason.startswith("the straight line beats the network's guess by the exact metrics: ")
+    assert rank(g.metrics) == min(rank(network), rank(line))
 
 
-def test_the_guess_is_pinned_to_the_boundary_states(learned):
+def test_a_networks_guess_meets_the_boundary_states_the_dynamics_and_u_max(learned):
     s, g = learned
+    if g.source != "mlp":
+        return
     np.testing.assert_array_equal(g.states[:, 0], s.starts)
     np.testing.assert_array_equal(g.states[:, -1], s.goals)
-    assert g.metrics.violations.boundary == 0.0
+    rel = g.metrics.relative_violations
+    assert rel.boundary == 0 and rel.dynamics < 1e-11  # an exact rollout, landed on the goal
+    assert np.abs(g.controls).max() <= s.u_max
 
 
 def test_guess_controls_are_the_least_squares_fit_of_the_dynamics(learned):
     s, g = learned
-    np.testing.assert_allclose(g.controls, lstsq_controls(s, g.states), rtol=0, atol=1e-12 * s.u_max)
-
-
-def test_default_networks_predict_plans_that_obey_the_dynamics(learned):
-    # the shipped default models end in a dynamics layer: their states are a rollout of their controls
-    _, g = learned
-    assert g.metrics.relative_violations.dynamics < 1e-9
+    np.testing.assert_allclose(g.controls, lstsq_controls(s, g.states), rtol=0, atol=1e-11 * s.u_max)
 
 
 def test_guess_metrics_are_the_metrics_of_its_plan(learned):
     s, g = learned
     assert g.metrics == evaluate(s, g.states, g.controls)  # the same plan, the same numbers
     assert g.to_dict()["metrics"] == g.metrics.to_dict()
-    assert set(g.to_dict()) == {"source", "family", "model", "latency_ms", "metrics", "message"}
+    assert set(g.to_dict()) == {"source", "family", "model", "latency_ms", "metrics", "message", "reason"}
 
 
-def test_every_shipped_model_gives_a_pinned_least_squares_guess_when_named():
+def test_every_shipped_model_gives_its_finished_plan_or_the_better_line_when_named():
     infos = model_infos()
     assert {i.role for i in infos} >= {"default", "baseline"}
     for info in infos:
         s = sample(info.family, 2)
         g = guess(s, model=info.name)
-        assert (g.source, g.family, g.model) == ("mlp", info.family, info.name)
-        np.testing.assert_array_equal(g.states[:, 0], s.starts)
-        np.testing.assert_array_equal(g.states[:, -1], s.goals)
-        np.testing.assert_allclose(g.controls, lstsq_controls(s, g.states), rtol=0, atol=1e-12 * s.u_max)
+        states, controls = _finished_network_plan(s, info.name)
+        if g.source == "mlp":
+            assert (g.family, g.model) == (info.family, info.name)
+            np.testing.assert_array_equal(g.states, states)
+            assert g.metrics.relative_violations.dynamics < 1e-11
+        else:
+            _assert_is_interpolation(s, g)
+            assert rank(evaluate(s, *interpolation(s))) < rank(evaluate(s, states, controls)), info.name
         assert g.metrics == evaluate(s, g.states, g.controls)
 
 
@@ -99,12 +143,108 @@ def test_a_scenario_no_model_covers_falls_back_to_the_straight_line(single_di, d
     for s in (single_di, di3d, single_cwh):
         g = guess(s)
         _assert_is_interpolation(s, g)
-        assert "no model covers this scenario" in g.message
+        assert g.reason.startswith("no model for ") and "no model covers this scenario" in g.message
 
 
 def test_a_family_scenario_on_another_grid_is_not_covered():
     s = sample("di2d-10", 0).model_copy(update={"horizon": 12})
-    _assert_is_interpolation(s, guess(s))
+    g = guess(s)
+    _assert_is_interpolation(s, g)
+    assert g.reason == "no model for horizon 12 (2-D double integrator models for 10 agents: horizon 10)"
+
+
+def _swarm(n):
+    """n agents in a row, each moving 1 up, rest to rest."""
+    return load_scenario({"agents": [{"start": [0.3 * i, 0, 0, 0], "goal": [0.3 * i, 1, 0, 0]} for i in range(n)]})
+
+
+@pytest.mark.parametrize("n", [8, 12])
+def test_a_swarm_of_a_size_no_model_takes_gets_the_line_and_says_so(n):
+    s = _swarm(n)
+    g = guess(s)
+    _assert_is_interpolation(s, g)
+    assert g.reason == f"no model for {n} agents (2-D double integrator models: 1 agent or 10 agents)"
+
+
+def _moved(s, shift=0.0, scale=1.0):
+    """s with every position scaled about the origin by scale, then shifted by shift on every axis."""
+    doc = s.model_dump(mode="json")
+    for agent in doc["agents"]:
+        for end in ("start", "goal"):
+            state = np.array(agent[end])
+            state[: s.dim] = state[: s.dim] * scale + shift
+            state[s.dim :] *= scale
+            agent[end] = state.tolist()
+    return load_scenario(doc)
+
+
+@pytest.mark.parametrize("shift, scale", [(5.0, 1.0), (0.0, 2.0)])
+def test_di2d_10_translated_or_scaled_leaves_the_domain_and_gets_the_line(shift, scale):
+    s = _moved(sample("di2d-10", 0), shift, scale)
+    g = guess(s)
+    _assert_is_interpolation(s, g)
+    starts = s.starts[:, 0]
+    want = f"starts outside the model's domain: x in [{starts.min():.3g}, {starts.max():.3g}] beyond ["
+    assert g.reason.startswith(want) and g.reason.endswith("] (di2d-10-100k)")
+
+
+def test_another_u_max_leaves_the_domain():
+    s = sample("di2d-10", 1).model_copy(update={"u_max": 0.2})
+    g = guess(s)
+    _assert_is_interpolation(s, g)
+    assert g.reason == "u_max 0.2 outside [0.1, 0.1] (di2d-10-100k)"
+
+
+def test_an_in_domain_di2d_10_scenario_gets_the_networks_guess():
+    s = sample("di2d-10", 1)
+    g = guess(s)
+    assert (g.source, g.model, g.reason) == ("mlp", "di2d-10-100k", "")
+    assert rank(g.metrics) <= rank(evaluate(s, *interpolation(s)))
+
+
+def test_a_network_guess_worse_than_the_line_by_the_exact_metrics_gives_the_line():
+    # di2d-10 seed 0 lies in the domain, but the network's plan brings a pair closer than the straight line does
+    s = sample("di2d-10", 0)
+    assert find_model(s).name == "di2d-10-100k"
+    network = evaluate(s, *_finished_network_plan(s))
+    line = evaluate(s, *interpolation(s))
+    assert not network.feasible and not line.feasible
+    assert line.relative_violations.max() < network.relative_violations.max()
+    g = guess(s)
+    _assert_is_interpolation(s, g)
+    assert g.reason == ("the straight line beats the network's guess by the exact metrics: largest relative violation "
+                        f"{line.relative_violations.collision:.3g} (collision) against largest relative violation "
+                        f"{network.relative_violations.collision:.3g} (collision) (di2d-10-100k)")
+
+
+def _widened_copy(tmp_path, name, **boxes):
+    """A copy of a shipped model whose card's domain boxes are replaced by the given {box: (low, high)}."""
+    src = Path(find_model(sample("di2d-1", 0), name=name).path)
+    dst = tmp_path / name
+    shutil.copytree(src, dst)
+    card = json.loads((dst / "card.json").read_text())
+    for box, (low, high) in boxes.items():
+        card["domain"][box] = {"low": list(low), "high": list(high)}
+    (dst / "card.json").write_text(json.dumps(card))
+    return tmp_path
+
+
+def test_a_coasting_transfer_gets_the_exact_straight_line_over_any_network(tmp_path):
+    # at constant velocity the straight line is an exact rollout of zero controls: feasible with zero fuel, the
+    # optimum; a network trained on rest-to-rest transfers (its domain widened here to admit the velocities)
+    # cannot beat it
+    wide = {"start_velocity": ((-1, -1), (1, 1)), "goal_velocity": ((-1, -1), (1, 1))}
+    models = _widened_copy(tmp_path, "di2d-1", **wide)
+    s = load_scenario({"agents": [{"start": [0, 0, 0.1, 0.1], "goal": [1, 1, 0.1, 0.1]}],
+                       "agent_radius": 0.1, "clearance": 0.1, "obstacles": [{"center": [0.9, 0.1], "radius": 0.1}]})
+    assert find_model(s, models).name == "di2d-1"
+    g = guess(s, model_dir=models)
+    _assert_is_interpolation(s, g)
+    assert g.metrics.feasible and g.metrics.fuel == pytest.approx(0.0, abs=1e-15)
+    network_fuel = evaluate(s, *_finished_network_plan_in(s, models)).fuel
+    assert network_fuel > 0.1  # it brakes and burns again
+    assert g.reason == ("the straight line beats the network's guess by the exact metrics: "
+                        f"feasible, fuel {g.metrics.fuel:.4g} against feasible, fuel {network_fuel:.4g} (di2d-1)")
 
 
 def test_a_named_model_that_does_not_match_falls_back_and_says_so():
@@ -112,11 +252,15 @@ def test_a_named_model_that_does_not_match_falls_back_and_says_so():
     g = guess(s, model="pro-1")
     _assert_is_interpolation(s, g)
     assert "no model named 'pro-1' matches" in g.message
+    assert g.reason == "no model for the 2-D double integrator (models: CWH)"
+    assert guess(s, model="nonesuch").reason == "no model named 'nonesuch'"
 
 
 def test_an_empty_model_directory_falls_back(tmp_path):
     s = sample("di2d-1", 0)
-    _assert_is_interpolation(s, guess(s, model_dir=tmp_path))
+    g = guess(s, model_dir=tmp_path)
+    _assert_is_interpolation(s, g)
+    assert g.reason == "no model for the 2-D double integrator"
 
 
 def test_interpolation_runs_straight_from_start_to_goal_at_constant_pace(sampled):

@@ -9,6 +9,7 @@ import pytest
 from planner.families import sample
 from planner.learning import datagen
 from planner.learning.dataset import loss_scale, prepare
+from planner.learning.domain import family_domain
 from planner.learning.extras import require_train_extra
 from planner.learning.features import control_maps, signature
 from planner.learning.model import load
@@ -44,6 +45,7 @@ def test_training_writes_a_model_whose_card_matches_its_weights(tiny_data, tmp_p
     assert {k: card["data"]["split"][k] for k in ("train", "val", "test")} == {
         "train": int((split == TRAIN).sum()), "val": int((split == VAL).sum()), "test": int((split == TEST).sum())}
     assert "committed_test_split" in card["metrics"], "annotated against tests/data/di2d-1.npz"
+    assert card["domain"] == family_domain("di2d-1")  # the ranges its guesses are served in
     states, controls = m.predict(arrays["features"][:2])
     np.testing.assert_allclose(states[:, :, -1], arrays["states"][:2, :, -1], atol=1e-9)
     assert json.loads((tmp_path / "m" / "card.json").read_text()) == card
