@@ -7,8 +7,8 @@ It runs the network, finishes its plan exactly (`planner.refiner.finish.finish`:
 x(T) on the goal, states rolled out with the exact dynamics) and compares it with the straight line by
 their exact metrics (`better`); the better is the guess. A scenario that no model serves gets the straight
 line (`interpolation`). `Guess.source` says which plan it is and `Guess.reason` why the fallback was
-given. Models are loaded once per model directory (`load_models`, cached); inference is a numpy forward
-pass (no torch at serving time).
+given; `network_guess` is the network's finished plan without the comparison. Models are loaded once per
+model directory (`load_models`, cached); inference is a numpy forward pass (no torch at serving time).
 """
 
 from __future__ import annotations
@@ -261,9 +261,10 @@ def _line(scenario: Scenario, t0: float, reason: str, message: str) -> Guess:
                  message, reason)
 
 
-def guess(scenario: Scenario, model_dir: str | Path | None = None, model: str | None = None) -> Guess:
-    """The learned guess for `scenario` when a model serves it and its finished plan is at least as good as the
-    straight line by `rank`; else the straight line, with `reason` saying why."""
+def network_guess(scenario: Scenario, model_dir: str | Path | None = None, model: str | None = None) -> Guess:
+    """The served model's finished plan, not compared with the straight line: what the network itself gives,
+    for studies of it (the report, benchmarks); the straight line, with its `reason`, where no model serves
+    the scenario. `guess` is this plus the comparison."""
     t0 = time.perf_counter()
     m, why = choose_model(scenario, model_dir, model)
     if m is None:
@@ -272,12 +273,25 @@ def guess(scenario: Scenario, model_dir: str | Path | None = None, model: str | 
     with single_thread():
         states, controls = _network_plan(m, scenario)
         metrics = evaluate(scenario, states, controls)
-        line_states, line_controls = interpolation(scenario)
-        line_metrics = evaluate(scenario, line_states, line_controls)
-    if why := better(metrics, line_metrics):
-        return Guess("interpolation", None, None, line_states, line_controls, line_metrics,
-                     (time.perf_counter() - t0) * 1e3, f"{why} ({m.name}); straight-line interpolation", f"{why} ({m.name})")
     return Guess("mlp", m.family, m.name, states, controls, metrics, (time.perf_counter() - t0) * 1e3)
+
+
+def guess(scenario: Scenario, model_dir: str | Path | None = None, model: str | None = None) -> Guess:
+    """The learned guess for `scenario` when a model serves it and its finished plan is at least as good as the
+    straight line by `rank`; else the straight line, with `reason` saying why."""
+    t0 = time.perf_counter()
+    g = network_guess(scenario, model_dir, model)
+    if g.source != "mlp":
+        return g
+    with single_thread():
+        states, controls = interpolation(scenario)
+        metrics = evaluate(scenario, states, controls)
+    if why := better(g.metrics, metrics):
+        why = f"{why} ({g.model})"
+        return Guess("interpolation", None, None, states, controls, metrics, (time.perf_counter() - t0) * 1e3,
+                     f"{why}; straight-line interpolation", why)
+    g.latency_ms = (time.perf_counter() - t0) * 1e3
+    return g
 
 
 def refine_start(g: Guess, warm_start: bool = True) -> tuple[np.ndarray, np.ndarray] | None:

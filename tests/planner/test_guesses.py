@@ -15,6 +15,7 @@ from planner.guesses import (
     load_models,
     min_energy,
     model_infos,
+    network_guess,
     rank,
     single_thread,
 )
@@ -210,6 +211,8 @@ def test_a_network_guess_worse_than_the_line_by_the_exact_metrics_gives_the_line
     line = evaluate(s, *interpolation(s))
     assert not network.feasible and not line.feasible
     assert line.relative_violations.max() < network.relative_violations.max()
+    net = network_guess(s)  # the network's plan itself, uncompared
+    assert (net.source, net.model) == ("mlp", "di2d-10-100k") and net.metrics == network
     g = guess(s)
     _assert_is_interpolation(s, g)
     assert g.reason == ("the straight line beats the network's guess by the exact metrics: largest relative violation "
