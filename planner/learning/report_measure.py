@@ -121,7 +121,7 @@ def hybrid_eval(model, scenarios: list[Scenario], gt_fuel: np.ndarray, recorded:
         if oracle is not None:
             rows["oracle"].append(_row(refine(sc, oracle["states"][j], oracle["controls"][j])))
         rows["cold"].append(_recorded_row(recorded, j) if recorded is not None else _row(refine(sc)))
-        g = guess(sc, model_dir=Path(model.path).parent, model=model.name)
+        g = network_guess(sc, model_dir=Path(model.path).parent, model=model.name)
         t0 = time.perf_counter()
         r = refine(sc, g.states, g.controls)
         wall = time.perf_counter() - t0
