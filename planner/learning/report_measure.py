@@ -112,8 +112,9 @@ def hybrid_eval(model, scenarios: list[Scenario], gt_fuel: np.ndarray, recorded:
                 oracle: dict | None = None) -> dict:
     """Refine from the network guess vs from the cold start. recorded: take the cold-start side from the
     test split's datagen records (same refiner run, same instances) instead of solving again. oracle: also
-    refine from the ground-truth plan itself (the best any guess could do)."""
-    from planner.guesses import guess
+    refine from the ground-truth plan itself (the best any guess could do). The guess is the network's own
+    (`network_guess`), never the straight line that `guess` may prefer: the report measures the network."""
+    from planner.guesses import network_guess
     from planner.refiner import refine
 
     rows = {"cold": [], "warm": [], "oracle": []}
