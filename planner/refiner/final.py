@@ -23,6 +23,7 @@ from planner.refiner.state import RunState
 
 POLISH_BELOW = 1e-3  # polish only solves tighter than this: a loose first convex solve only shows the support
 WIDE_MARGIN = 10  # the last repair solve's margin, in collision margins: room for ADMM's residuals
+LP_PER_FACTORIZATION = 3  # a run's first exact LP takes up to about this many of its QP factorizations
 
 
 def best_candidate(candidates: list[Candidate]) -> Candidate:
@@ -136,7 +137,11 @@ def _lp_rounds(state: RunState, z: np.ndarray) -> list[Candidate]:
     construction, and the last one is a KKT point of the problem. Empty when no feasible plan came of it."""
     p = state.problem
     start = state.candidate(z)
-    result = polish_plan(p.scenario, start.states, start.controls, deadline=state.deadline)
+    # Under a time limit the rounds must end by the promise; the first LP costs about a factorization or more.
+    result = polish_plan(p.scenario, start.states, start.controls, deadline=state.promise,
+                         first_round_s=LP_PER_FACTORIZATION * state.qp.refactor_s)
+    if result.status == "time_limit" or state.past_deadline():
+        state.late = True  # the rounds stopped at the deadline
     state.history.append(IterationRecord(len(state.history) + 1, result.fuel, 0.0, float("nan"), 0,
                                          f"exact LP rounds: {result.rounds} ({result.status})"))
     candidates = [start]

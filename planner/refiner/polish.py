@@ -276,25 +276,30 @@ def _polish_round(lp: FuelLP, states: np.ndarray, buffer: float, margin: float
 
 
 def polish_plan(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *, rounds: int = ROUNDS,
-                buffer: float = POLISH_BUFFER, margin: float = HALF_SPACE_MARGIN, deadline: float | None = None
-                ) -> PolishResult:
+                buffer: float = POLISH_BUFFER, margin: float = HALF_SPACE_MARGIN, deadline: float | None = None,
+                first_round_s: float = 0.0) -> PolishResult:
     """Polish the plan (states (N, T+1, nx), controls (N, T, nu)): linearize its half-spaces (pairs within
     (1 + buffer) d), solve that LP exactly, and repeat at the new plan up to `rounds` times while the fuel
     drops: a round that lowers it by less than FUEL_DECREASE is discarded, one that lowers it by less than
-    SETTLED is the last. deadline: a `time.perf_counter()` reading after which no further LP starts (status
-    "time_limit" when none did; one LP is not interrupted). A round's plan replaces the one before only when it is feasible by
-    `evaluate` and has less fuel (any feasible plan replaces an infeasible given one). See `PolishResult`."""
+    SETTLED is the last. deadline: a `time.perf_counter()` reading by which the rounds must have ended: a round
+    starts only when the last one's duration (first_round_s, an estimate, before the first) fits before it
+    (status "time_limit" when none did; an LP is not interrupted). A round's plan replaces the one before only
+    when it is feasible by `evaluate` and has less fuel (any feasible plan replaces an infeasible given one).
+    See `PolishResult`."""
     lp = FuelLP(scenario)
     given = evaluate(scenario, states, controls)
     best, best_metrics, base = None, given, states
     done = solves = rows = 0
     status = "optimal"
+    round_s = first_round_s
     for _ in range(rounds):
-        if deadline is not None and time.perf_counter() > deadline:
+        t_round = time.perf_counter()
+        if deadline is not None and t_round + round_s > deadline:
             status = status if done else "time_limit"
             break
         new_states, new_controls, n_solves, rows, lp_status = _polish_round(lp, base, buffer, margin)
         solves += n_solves
+        round_s = time.perf_counter() - t_round
         if new_states is None:
             status = status if done else lp_status
             break

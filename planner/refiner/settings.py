@@ -54,8 +54,9 @@ class FinalSettings:
     eps_exact: float = 1e-5  # OSQP tolerance of the wider-margin repair solve and of `solve_subproblem`
     repair_limit: float = 1e-2  # finished plans that overlap by at most this (relative) are repaired (`finish.repair`)
     # Swarms larger than this finish by exact LP rounds (HiGHS) instead of proximal ADMM solves: each LP's plan is
-    # exactly feasible and the rounds reach the local optimum, where ADMM's solves settle slowly at this size.
-    lp_above: int = 50
+    # exactly feasible and the rounds reach the local optimum with less fuel, sooner; one agent's final phase
+    # ends at a certified vertex, which is cheaper than an LP.
+    lp_above: int = 1
 
 
 @dataclass(frozen=True)

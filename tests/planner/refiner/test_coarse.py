@@ -58,8 +58,9 @@ def network_start():
 
 @pytest.mark.parametrize("start_of", ["min_energy", "network"])
 def test_a_long_horizon_warm_start_keeps_the_better_of_its_own_and_the_cold_coarse_plan(pro10_four, start_of):
-    if start_of == "min_energy":  # obeys the dynamics, but ignores the other agents: its coarse plan wins
-        s = pro10_four
+    if start_of == "min_energy":  # obeys the dynamics, but ignores the other agents: here its coarse plan wins
+        full = sample("pro-10", 7).model_dump()
+        s = Scenario.model_validate({**full, "agents": full["agents"][:4]})
         start = min_energy(s)
     else:
         s, start = network_start()

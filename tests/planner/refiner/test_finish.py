@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from planner import evaluate, load_scenario, refine, sample
+from planner import RefinerSettings, evaluate, load_scenario, refine, sample
 from planner.dynamics import discrete, horizon_maps
 from planner.guesses import min_energy
 from planner.reference import lp_optimum
-from planner.refiner import finish, repair, rollout
+from planner.refiner import FinalSettings, finish, repair, rollout
 from tests.cases import cw_transition
 from tests.planner.refiner.scenarios import rest_to_rest
 
@@ -132,7 +132,9 @@ def test_repair_that_would_exceed_the_control_bound_is_none():
 
 def test_repair_keeps_saturated_burns_and_the_terminal_states_of_a_two_agent_overlap():
     s = sample("di2d-10", 3)
-    plan = refine(s)
+    # A plan of the ADMM final phase: its pairs keep the collision margin, so only the pushed pair overlaps
+    # (the LP rounds' plans hold many pairs exactly at their distance).
+    plan = refine(s, settings=RefinerSettings(final=FinalSettings(lp_above=s.n_agents)))
     assert plan.metrics.feasible
     # Push agent i toward agent j at their closest step by 0.2 % of the required distance, keeping x(T).
     pos = plan.states[:, :, : s.dim]

@@ -6,10 +6,10 @@ import time
 import numpy as np
 import pytest
 
-from planner import evaluate, refine, sample, sample_swarm
+from planner import RefinerSettings, evaluate, refine, sample, sample_swarm
 from planner.dynamics import horizon_maps
 from planner.metrics import state_scale
-from planner.refiner import rollout
+from planner.refiner import FinalSettings, rollout
 from planner.refiner.polish import (
     HALF_SPACE_MARGIN,
     POLISH_BUFFER,
@@ -25,12 +25,16 @@ from .scenarios import rest_to_rest
 cp = pytest.importorskip("cvxpy")
 reference = pytest.importorskip("planner.reference")
 
+# Plans of the ADMM final phase keep a margin on their near pairs, so polishing them gains something; the
+# refiner's default for swarms already ends with these LP rounds.
+ADMM_FINAL = RefinerSettings(final=FinalSettings(lp_above=10**6))
+
 
 @pytest.fixture(scope="module")
 def refined_di2d10():
     """di2d-10 seed 0 and its refined plan: agents near each other, so the LP has pair rows."""
     s = sample("di2d-10", 0)
-    r = refine(s)
+    r = refine(s, settings=ADMM_FINAL)
     return s, r.states, r.controls
 
 
@@ -113,7 +117,7 @@ def test_polished_plan_is_exact_bounded_feasible_and_cheaper(refined_di2d10):
 @pytest.mark.parametrize(("family", "seed"), [("di2d-10", 1), ("di2d-10", 2), ("di2d-1", 0), ("pro10_four", None)])
 def test_fuel_never_rises_from_round_to_round(family, seed, request):
     s = request.getfixturevalue(family) if seed is None else sample(family, seed)
-    r = refine(s)
+    r = refine(s, settings=ADMM_FINAL)
     fuels = [r.metrics.fuel] + [polish_plan(s, r.states, r.controls, rounds=k).fuel for k in (1, 2, 3)]
     assert all(later <= earlier for earlier, later in zip(fuels, fuels[1:], strict=False))
     assert fuels[-1] < fuels[0]  # these plans keep a margin on their near pairs: polishing gains something
@@ -184,3 +188,12 @@ def test_deadline_already_past_starts_no_lp(refined_di2d10):
     result = polish_plan(s, states, controls, deadline=time.perf_counter() - 1.0)
     assert result.states is None and result.status == "time_limit" and result.lp_solves == 0
     assert result.fuel == result.fuel_before
+
+
+@pytest.mark.parametrize(("family", "seed"), [("di2d-10", 1), ("pro10_four", None)])
+def test_a_converged_swarm_plan_is_at_the_optimum_of_its_own_linearization(family, seed, request):
+    s = request.getfixturevalue(family) if seed is None else sample(family, seed)
+    r = refine(s)  # the default final phase of a swarm: exact LP rounds until the fuel settles
+    assert r.status == "converged" and r.metrics.feasible
+    again = polish_plan(s, r.states, r.controls, rounds=2)
+    assert again.fuel >= r.metrics.fuel * (1 - 1e-4)  # within 0.01 % of the local optimum

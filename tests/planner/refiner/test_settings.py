@@ -59,7 +59,7 @@ def test_tolerances_are_ordered_as_the_phases_need():
 def test_max_iterations_bounds_the_loop():
     s = sample("di2d-10", 0)
     r = refine(s, settings=RefinerSettings(max_iterations=1))
-    loop = [h for h in r.history if "final" not in h.osqp_status and "repair" not in h.osqp_status]
+    loop = [h for h in r.history if not any(w in h.osqp_status for w in ("final", "repair", "LP rounds"))]
     assert len(loop) == 1
     assert r.status in (SolverStatus.MAX_ITERATIONS, SolverStatus.CONVERGED, SolverStatus.INFEASIBLE)
     assert refine(s).status == SolverStatus.CONVERGED
@@ -67,7 +67,7 @@ def test_max_iterations_bounds_the_loop():
 
 def test_the_final_phase_runs_at_most_as_many_solves_as_it_has_tolerances():
     s = sample("di2d-10", 0)
-    short = RefinerSettings(final=FinalSettings(eps=(1e-4,) * 2))
+    short = RefinerSettings(final=FinalSettings(eps=(1e-4,) * 2, lp_above=s.n_agents))  # the ADMM final phase
     r = refine(s, settings=short)
     final = [h for h in r.history if "(final" in h.osqp_status]
     assert 1 <= len(final) <= 2

@@ -27,7 +27,8 @@ def test_osqp_subproblem_at_a_refined_plan_matches_cvxpy_clarabel(family, seed):
 
 def test_subproblem_solution_obeys_its_own_half_spaces():
     s = sample("di2d-10", 2)
-    cold = refine(s)
+    # A plan of the ADMM final phase, which keeps the collision margin the subproblem's rows ask for.
+    cold = refine(s, settings=RefinerSettings(final=FinalSettings(lp_above=s.n_agents)))
     sub = solve_subproblem(s, cold.states, cold.controls, NO_PROX)
     pos, ref = sub.states[:, :, : s.dim], cold.states[:, :, : s.dim]
     i, j, t = sub.pairs.T
