@@ -1,6 +1,7 @@
 """Scale benchmark: cold-start refinement of swarms of growing size, and time limits on large ones.
 
-Two tables, written to bench/results/scale.json:
+Three tables, written to bench/results/scale.json:
+- paper: the paper's four families against the baseline, instance by instance (time and fuel ratios);
 - size: 2-D double integrator swarms (`swarm-2d`) and CWH PRO-to-PRO swarms (`pro`) of N agents, each N on
   --seeds seeds: wall time, status, feasibility by `evaluate`, fuel, peak RSS, and the time to the first
   feasible plan where the refiner reports it;
@@ -12,6 +13,7 @@ Every run is its own process (peak RSS is per process). With --baseline DIR (a c
 ours (interleaved), up to the sizes in --baseline-max.
 
     python bench/scale.py [--seeds 3] [--large 2d=500 pro=100 --large-seeds 1]
+                          [--paper di2d-1 di2d-10 pro-1 pro-10 --paper-seeds 20]
                           [--sizes 2d=10,20,50,100,200,500,1000 pro=10,20,50,100]
                           [--limits 0.2 1 5] [--limit-cases 2d=50,100,200,500 pro=50]
                           [--baseline DIR] [--baseline-max 2d=200 pro=50] [--timeout 600] [--out FILE]
@@ -49,6 +51,9 @@ def child(path: str, limit: float | None, watch: bool) -> None:
 
     scenario = Scenario.model_validate(json.loads(Path(path).read_text()),
                                        context={"limits": Limits(NO_LIMIT, NO_LIMIT, NO_LIMIT)})
+    from planner import sample
+
+    refine(sample("di2d-10", 0))  # untimed: the process's one-time costs (imports, solver libraries' first use)
     first = []
     t0 = time.perf_counter()
     kwargs = {}
@@ -103,6 +108,38 @@ def scenario_file(tmp: Path, key: str, n: int, seed: int) -> Path:
     return path
 
 
+def paper_file(tmp: Path, family: str, seed: int) -> Path:
+    from planner import sample
+
+    path = tmp / f"{family}-{seed}.json"
+    if not path.exists():
+        path.write_text(json.dumps(sample(family, seed).model_dump(mode="json")))
+    return path
+
+
+def paper_rows(tmp: Path, families: list[str], seeds: int, baseline: Path | None, timeout: float) -> list[dict]:
+    """The paper's families on seeds 10000.., ours and the baseline's run by run: per family the medians and
+    the median of the per-instance time and fuel ratios."""
+    rows = []
+    for family in families:
+        ours, base = [], []
+        for k in range(seeds):
+            path = paper_file(tmp, family, 10_000 + k)
+            ours.append(run_one(ROOT, path, None, timeout))
+            if baseline:
+                base.append(run_one(baseline, path, None, timeout))
+        row = {"family": family, "ours": summary(ours), "ours_runs": ours}
+        if base:
+            pairs = [(a, b) for a, b in zip(ours, base, strict=True) if a.get("wall_s") and b.get("wall_s")]
+            row |= {"baseline": summary(base), "baseline_runs": base,
+                    "time_ratio_median": float(np.median([a["wall_s"] / b["wall_s"] for a, b in pairs])),
+                    "fuel_ratio_median": float(np.median([a["fuel"] / b["fuel"] for a, b in pairs if b["fuel"]])),
+                    "fuel_ratio_max": float(max(a["fuel"] / b["fuel"] for a, b in pairs if b["fuel"]))}
+        rows.append(row)
+        print(json.dumps({k: v for k, v in row.items() if not k.endswith("_runs")}), flush=True)
+    return rows
+
+
 def summary(runs: list[dict]) -> dict:
     """Medians over seeds of the runs that finished."""
     done = [r for r in runs if r.get("wall_s") is not None]
@@ -129,6 +166,9 @@ def main() -> None:
     ap.add_argument("--reference-max", nargs="*", default=["2d=200", "pro=50"],
                     help="time-limit cases up to these sizes also run once unlimited, watched: the first feasible time")
     ap.add_argument("--timeout", type=float, default=600.0, help="seconds per run before it is killed")
+    ap.add_argument("--paper", nargs="*", default=["di2d-1", "di2d-10", "pro-1", "pro-10"],
+                    help="the paper's families, run on --paper-seeds seeds against the baseline")
+    ap.add_argument("--paper-seeds", type=int, default=20)
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args()
     if args.child:
@@ -145,9 +185,11 @@ def main() -> None:
               "date": datetime.now(UTC).isoformat(timespec="seconds"), "commit": commit,
               "baseline": str(args.baseline) if args.baseline else None, "seeds": args.seeds,
               "large": args.large, "large_seeds": args.large_seeds, "timeout_s": args.timeout,
-              "load_average_start": load_average(), "size": [], "time_limit": []}
+              "load_average_start": load_average(), "paper": [], "size": [], "time_limit": []}
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
+        result["paper"] = paper_rows(tmp, args.paper, args.paper_seeds, args.baseline, args.timeout)
+        args.out.write_text(json.dumps(result, indent=1) + "\n")
         for key, ns in sizes.items():
             for n in ns:
                 ours, base = [], []

@@ -374,12 +374,21 @@ def _scale_cell(summary: dict[str, Any] | None) -> str:
     return f"{wall} ({summary['feasible']}/{summary['runs']}{f', {killed} killed' if killed else ''})"
 
 
+FAMILY_AGENTS = {"di2d-1": "1", "di2d-10": "10", "pro-1": "1", "pro-10": "10"}
+
+
 def table_scale() -> str:
     path = RESULTS / "scale.json"
     doc = _load(path)
     if not doc:
         return _missing(path, "`python bench/scale.py`")
     rows = []
+    for row in doc.get("paper", []):  # per-instance ratios: the same instance, ours next to the baseline's
+        ours, base = row["ours"], row.get("baseline")
+        rows.append([f"{row['family']} (paper)", FAMILY_AGENTS.get(row["family"], "–"), _scale_cell(ours),
+                     _scale_cell(base), f"{row['time_ratio_median']:.2f}" if base else "–",
+                     f"{row['fuel_ratio_median']:.4f}" if base else "–",
+                     _g(ours["peak_rss_mb"]) if ours["peak_rss_mb"] else "–", ", ".join(ours["statuses"])])
     for row in doc["size"]:
         ours, base = row["ours"], row.get("baseline")
         ratio = (f"{ours['wall_s'] / base['wall_s']:.2f}" if base and ours["wall_s"] and base["wall_s"] else "–")
@@ -388,7 +397,8 @@ def table_scale() -> str:
                      _g(ours["peak_rss_mb"]) if ours["peak_rss_mb"] else "–", ", ".join(ours["statuses"])])
     header = ["family", "N", "s, median (feasible/runs)", "baseline s (feasible/runs)", "time / baseline",
               "fuel / baseline", "peak RSS MB", "statuses"]
-    note = (f"Cold starts, medians over the seeds run (sizes from {doc.get('large')} on: {doc.get('large_seeds')} "
+    note = ("Paper rows: medians over their seeds, and the medians of the per-instance time and fuel ratios. "
+            f"Swarm rows: cold starts, medians over the seeds run (sizes from {doc.get('large')} on: {doc.get('large_seeds')} "
             f"seed); a run past {_g(doc.get('timeout_s') or 0)} s is killed. Baseline: `{doc.get('baseline')}`, "
             "each run next to ours.\n\n")
     return _table(header, rows) + "\n" + note + _sources([_source(path, doc)]) + "\n"
