@@ -39,7 +39,7 @@ HALF_SPACE_MARGIN = 1e-8  # relative margin on each required distance: HiGHS's f
 COINCIDENT = 1e-6  # centres closer than this times d have no meaningful direction: no normal, polish declines
 FUEL_DECREASE = 1e-9  # a round must lower the fuel by at least this (relative) to replace the plan
 SETTLED = 1e-5  # a round that lowered the fuel by less than this (relative) is the last: the next gains less still
-ROUNDS = 20  # linearizations at most: small plans settle in a few, crowded swarms and long CWH horizons in many more
+ROUNDS = 50  # linearizations at most: small plans settle in a few, crowded swarms in tens (each warm round is cheap)
 CUT_ROUNDS = 10  # pairs outside the buffer that come closer than d: their rows join, this many times at most (warm, cheap)
 HIGHS_OPTIONS = {
     "output_flag": False,  # silent: the library never writes to stdout
