@@ -12,6 +12,11 @@ period later (`backstop_grace`). A job stopped at its time limit ends ``succeede
 Cancelling a running job asks its worker to stop the same way. A job whose worker was gone before it started
 (`WorkerLost`) goes back to the head of the queue for the next worker.
 
+A running job's first feasible plan arrives from its worker ahead of the answer: it is kept on the live job
+(`Job.first_feasible`, shown by the plan resource and its event stream while the job runs), and its time,
+from the job's start to the plan's arrival (the clock of `refine_ms`), goes into the job's timings as
+``first_feasible_ms``.
+
 What a worker runs is `refine_job` (default `service.worker.refine_job`); tests inject a deliberately slow
 one, so that no test depends on how long a real refinement takes.
 """
@@ -100,13 +105,21 @@ class Job:
     dispatches: int = 0  # workers it was handed to
     slot: WorkerSlot | None = None
     done: asyncio.Event = field(default_factory=asyncio.Event)
+    first_feasible: bytes | None = None  # encoded section {states, controls, metrics, first_feasible_ms}
+    first_feasible_ms: float | None = None
+    settled: asyncio.Event = field(default_factory=asyncio.Event)  # set at the first feasible plan or the end
 
     def timings(self) -> dict[str, float | None]:
         end = self.finished
         queue_ms = ((self.started or end) - self.created) * 1e3 if (self.started or end) else None
         refine_ms = (end - self.started) * 1e3 if end and self.started else None
         total_ms = self.guess_ms + (end - self.created) * 1e3 if end else None
-        return {"guess_ms": self.guess_ms, "queue_ms": queue_ms, "refine_ms": refine_ms, "total_ms": total_ms}
+        return {"guess_ms": self.guess_ms, "queue_ms": queue_ms, "refine_ms": refine_ms, "total_ms": total_ms,
+                "first_feasible_ms": self.first_feasible_ms}
+
+    def running_feasible(self) -> bytes | None:
+        """The encoded first feasible plan while the job runs; None before it has one and once it has ended."""
+        return self.first_feasible if self.status == JobStatus.RUNNING else None
 
 
 def backstop_grace(timeout_s: float) -> float:
@@ -289,7 +302,8 @@ class JobManager:
         states, controls = job.start if job.start is not None else (None, None)
         try:
             out = await slot.run(self.refine_job, job.scenario, states, controls, int(job.options["max_iterations"]),
-                                 timeout * SOFT_LIMIT_SHARE, timeout=timeout, grace=backstop_grace(timeout))
+                                 timeout * SOFT_LIMIT_SHARE, timeout=timeout, grace=backstop_grace(timeout),
+                                 on_feasible=lambda section: self._feasible(job, section))
         except asyncio.CancelledError:
             raise
         except WorkerLost as exc:
@@ -309,6 +323,17 @@ class JobManager:
         finally:
             self.metrics.jobs_running.dec()
             job.slot = None
+
+    def _feasible(self, job: Job, section: dict[str, Any]) -> None:
+        """The running job's first feasible plan (states, controls, metrics), as its worker reported it: kept on
+        the job with its time, which also goes into the stored timings. Late news of an ended job is dropped."""
+        if job.status != JobStatus.RUNNING or job.first_feasible is not None:
+            return
+        job.first_feasible_ms = (time.time() - job.started) * 1e3
+        job.first_feasible = jsonio.dumps({**section, "first_feasible_ms": job.first_feasible_ms})
+        job.settled.set()
+        if job.persist:
+            self.store.update(job.id, timings=jsonio.dumps(job.timings()).decode())
 
     def _answered(self, job: Job, out: dict[str, Any], timeout: float) -> None:
         """A worker's answer: succeeded, unless the refinement stopped at its time limit with no feasible plan
@@ -368,6 +393,7 @@ class JobManager:
         self.metrics.jobs.labels(status).inc()
         self.metrics.queue_depth.set(len(self._live))
         job.done.set()
+        job.settled.set()
 
     def cancel(self, job: Job, reason: str = "cancelled by client") -> None:
         """Cancel a queued or running job; a running job's worker is asked to stop (and killed only if it has

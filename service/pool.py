@@ -325,10 +325,13 @@ class WorkerSlot:
 
     # ----- running -----
 
-    async def run(self, fn: Callable[..., Any], *args: Any, timeout: float, grace: float = 0.0) -> Any:
+    async def run(self, fn: Callable[..., Any], *args: Any, timeout: float, grace: float = 0.0,
+                  on_feasible: Callable[[Any], None] | None = None) -> Any:
         """Run fn(*args) in this slot's process. At `timeout` the job is asked to stop (`request_stop`); its
-        process is killed if it has not answered `grace` seconds later (WorkerTimeout). WorkerLost: the
-        job never started (the process was gone); WorkerDied: it died during the job. Both restart it."""
+        process is killed if it has not answered `grace` seconds later (WorkerTimeout). on_feasible: called on
+        the event loop with the job's first feasible plan when the job reports one (`worker.report_feasible`)
+        before its answer. WorkerLost: the job never started (the process was gone); WorkerDied: it died
+        during the job. Both restart it."""
         if not self.alive:
             raise WorkerLost("worker process not ready")
         self.busy = True
@@ -336,7 +339,7 @@ class WorkerSlot:
         self._stop.value = 0
         try:
             await self._hand_over(fn, args)
-            return await self._answer(timeout, grace)
+            return await self._answer(timeout, grace, on_feasible)
         finally:
             self.busy = False
             if self._backstop is not None:
@@ -359,16 +362,20 @@ class WorkerSlot:
             self.start()
             raise WorkerLost(f"unexpected message {kind!r} instead of the job's acknowledgement")
 
-    async def _answer(self, timeout: float, grace: float) -> Any:
-        fut = self._receive()
-        asked = False  # whether the job was asked to stop at its timeout
+    async def _answer(self, timeout: float, grace: float, on_feasible: Callable[[Any], None] | None) -> Any:
+        """The job's answer; a ("feasible", section) message before it goes to on_feasible."""
+        loop = asyncio.get_running_loop()
+        stop_at = loop.time() + timeout
         try:
-            try:
-                kind, payload = await asyncio.wait_for(asyncio.shield(fut), timeout)
-            except TimeoutError:
-                asked = True
-                self.request_stop()  # the refinement stops itself at its time limit; this is for jobs that did not
-                kind, payload = await asyncio.wait_for(fut, grace)
+            while True:
+                kind, payload = await self._next(stop_at, stop_at + grace)
+                if kind != "feasible":
+                    break
+                if on_feasible is not None:
+                    try:
+                        on_feasible(payload)
+                    except Exception:  # the job still runs in the process: keep waiting for its answer
+                        log.exception("worker %d: the first feasible plan's handler failed", self.index)
         except TimeoutError as exc:
             self.kill()
             self.start()
@@ -378,15 +385,29 @@ class WorkerSlot:
             self.start()
             raise
         except asyncio.CancelledError:  # shutdown: the process is mid-job, do not reuse it
-            fut.cancel()
             self.kill()
             raise
+        asked = loop.time() >= stop_at  # whether the job was asked to stop at its timeout
         if kind == "error" and asked:
             raise WorkerTimeout(f"refinement ran past its timeout of {timeout:g} s and, asked to stop, ended with "
                                 f"an error: {payload}")
         if kind == "error":
             raise WorkerError(payload)
         return payload
+
+    async def _next(self, stop_at: float, kill_at: float) -> tuple[str, Any]:
+        """The job's next message; at stop_at (event-loop time) the job is asked to stop, and past kill_at
+        TimeoutError (the backstop)."""
+        loop = asyncio.get_running_loop()
+        fut = self._receive()
+        try:
+            if loop.time() < stop_at:
+                with contextlib.suppress(TimeoutError):
+                    return await asyncio.wait_for(asyncio.shield(fut), stop_at - loop.time())
+            self.request_stop()  # the refinement stops itself at its time limit; this is for jobs that did not
+            return await asyncio.wait_for(fut, max(kill_at - loop.time(), 0.0))
+        finally:
+            fut.cancel()  # a no-op once it has its message
 
 
 def _how(code: int | None) -> str:

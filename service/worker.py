@@ -1,7 +1,8 @@
 """Functions run inside the refinement worker processes (spawned; one job at a time per process).
 
 They only call the library: validate the scenario, run `planner.refiner`, and return a
-JSON-ready result with numpy arrays (pickled back to the service).
+JSON-ready result with numpy arrays (pickled back to the service). While a job runs, its first feasible plan
+goes to the service at once (`report_feasible`), ahead of the answer.
 """
 
 from __future__ import annotations
@@ -73,6 +74,8 @@ def initialize(nice: int = 0) -> None:
 
 
 _stop_flag: Any = None  # this process's stop flag (`serve`), raised by the service to stop the running job
+_answers: Any = None  # this process's answer pipe (`serve`), for the running job's first feasible plan
+_feasible_sent = False  # whether the running job has reported its first feasible plan (one message per job)
 
 
 def stop_requested() -> bool:
@@ -81,12 +84,28 @@ def stop_requested() -> bool:
     return _stop_flag is not None and bool(_stop_flag.value)
 
 
+def report_feasible(section: dict[str, Any]) -> None:
+    """Send the running job's first feasible plan to the service now, as ("feasible", section) ahead of its
+    answer; later calls during the same job send nothing, so a job sends at most one such message."""
+    global _feasible_sent
+    if _answers is None or _feasible_sent:
+        return
+    _feasible_sent = True
+    try:
+        data = pickle.dumps(("feasible", section))
+    except Exception:  # the service then learns of the plan with the answer
+        return
+    with contextlib.suppress(EOFError, OSError):  # the service has gone: the answer's send ends the loop
+        _answers.send_bytes(data)
+
+
 def serve(jobs: Any, answers: Any, nice: int = 0, stop_flag: Any = None) -> None:
     """Worker main loop: announce ("ready", pid) on `answers`, then for each (fn, args) read from `jobs`
-    acknowledge ("started", None) and answer ("ok", result) or ("error", message), until the job pipe
-    closes. stop_flag: a shared byte the service sets to ask the running job to stop (`stop_requested`)."""
-    global _stop_flag
-    _stop_flag = stop_flag
+    acknowledge ("started", None), send at most one ("feasible", section) (`report_feasible`) and answer
+    ("ok", result) or ("error", message), until the job pipe closes. stop_flag: a shared byte the service sets
+    to ask the running job to stop (`stop_requested`)."""
+    global _stop_flag, _answers, _feasible_sent
+    _stop_flag, _answers = stop_flag, answers
     initialize(nice)
     answers.send(("ready", os.getpid()))
     while True:
@@ -100,6 +119,7 @@ def serve(jobs: Any, answers: Any, nice: int = 0, stop_flag: Any = None) -> None
             answers.send(("started", None))
         except (EOFError, OSError):
             return
+        _feasible_sent = False
         try:
             if isinstance(job, Exception):
                 raise job
@@ -125,13 +145,21 @@ def refine_job(
     time_limit_s: float | None,
 ) -> dict[str, Any]:
     """Refine `scenario` from (states, controls), or from the refiner's cold start when states is None; the
-    refinement stops at time_limit_s or when the service asks (`stop_requested`), with its best plan."""
+    refinement stops at time_limit_s or when the service asks (`stop_requested`), with its best plan. Its first
+    feasible plan goes to the service as soon as the refiner has it (`report_feasible`)."""
     from planner import RefinerSettings, refine
     from service.core.config import admitted
 
     sc = admitted(scenario)
     settings = RefinerSettings(max_iterations=max_iterations, time_limit_s=time_limit_s)
-    return refined_answer(refine(sc, states, controls, settings, should_stop=stop_requested))
+    return refined_answer(refine(sc, states, controls, settings, should_stop=stop_requested,
+                                 on_feasible=feasible_reporter))
+
+
+def feasible_reporter(states: Any, controls: Any, metrics: Any) -> None:
+    """The refiner's `on_feasible`: the plan (states (N, T+1, nx), controls (N, T, nu), its `planner.Metrics`)
+    reported to the service (`report_feasible`)."""
+    report_feasible({"states": states, "controls": controls, "metrics": metrics.to_dict()})
 
 
 def refined_answer(res: RefineResult) -> dict[str, Any]:

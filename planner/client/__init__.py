@@ -29,6 +29,8 @@ from planner.client.errors import (
 )
 from planner.client.results import (
     FailedEvent,
+    FeasibleEvent,
+    FirstFeasible,
     GuessEvent,
     JobStatus,
     ModelCatalog,
@@ -49,7 +51,9 @@ __all__ = [
     "Conflict",
     "ConnectionFailed",
     "FailedEvent",
+    "FeasibleEvent",
     "FieldError",
+    "FirstFeasible",
     "GuessEvent",
     "InvalidInput",
     "JobStatus",

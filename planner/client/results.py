@@ -51,12 +51,25 @@ class Timings:
     queue_ms: float | None = None
     refine_ms: float | None = None
     total_ms: float | None = None
+    first_feasible_ms: float | None = None  # when the refiner's first feasible plan came (None: it had none)
+
+
+@dataclass
+class FirstFeasible:
+    """A running plan's first feasible plan: states (N, T+1, nx), controls (N, T, nu), its metrics (`fuel`), and
+    when it came (milliseconds from the start of the refinement)."""
+
+    states: np.ndarray
+    controls: np.ndarray
+    metrics: Metrics
+    first_feasible_ms: float
 
 
 @dataclass
 class PlanResource:
     """A plan as the service stores it; `refined` is None until it has succeeded, `error` says why it failed or
-    was cancelled. `created`/`updated` are ISO 8601 UTC."""
+    was cancelled; `first_feasible` is the refiner's first feasible plan while the plan runs (None before and
+    after). `created`/`updated` are ISO 8601 UTC."""
 
     id: str
     status: JobStatus
@@ -68,6 +81,7 @@ class PlanResource:
     refined: RefinedPlan | None
     timings: Timings
     error: str | None
+    first_feasible: FirstFeasible | None = None
 
 
 @dataclass
@@ -98,6 +112,14 @@ class GuessEvent:
 
 
 @dataclass
+class FeasibleEvent:
+    """The running plan's first feasible plan, as soon as the refiner has one (at most once, before the end)."""
+
+    id: str
+    first_feasible: FirstFeasible
+
+
+@dataclass
 class RefinedEvent:
     """The plan succeeded: its refined plan; the stream ends after it."""
 
@@ -117,7 +139,7 @@ class FailedEvent:
     timings: Timings | None
 
 
-PlanEvent = GuessEvent | RefinedEvent | FailedEvent
+PlanEvent = GuessEvent | FeasibleEvent | RefinedEvent | FailedEvent
 
 
 def _known(cls: type, doc: dict[str, Any], **parsed: Any) -> Any:
@@ -147,6 +169,11 @@ def refined(doc: dict[str, Any]) -> RefinedPlan:
     return RefinedPlan(_array(doc["states"]), _array(doc["controls"]), metrics(doc["metrics"]), solver)
 
 
+def first_feasible(doc: dict[str, Any]) -> FirstFeasible:
+    return FirstFeasible(_array(doc["states"]), _array(doc["controls"]), metrics(doc["metrics"]),
+                         float(doc["first_feasible_ms"]))
+
+
 def timings(doc: dict[str, Any] | None) -> Timings | None:
     return _known(Timings, doc) if doc is not None else None
 
@@ -162,6 +189,7 @@ def plan(doc: dict[str, Any]) -> PlanResource:
         guess=guess(doc["guess"]) if doc.get("guess") else None,
         refined=refined(doc["refined"]) if doc.get("refined") else None,
         timings=timings(doc["timings"]), error=doc.get("error"),
+        first_feasible=first_feasible(doc["first_feasible"]) if doc.get("first_feasible") else None,
     )
 
 
@@ -190,6 +218,8 @@ def event(sse: ServerSentEvent) -> PlanEvent | None:
     doc = json.loads(sse.data)
     if sse.event == "guess":
         return GuessEvent(guess(doc) if doc else None)
+    if sse.event == "feasible":
+        return FeasibleEvent(doc["id"], first_feasible(doc["first_feasible"]))
     if sse.event == "refined":
         return RefinedEvent(doc["id"], JobStatus(doc["status"]), refined(doc["refined"]), timings(doc["timings"]))
     if sse.event == "failed":

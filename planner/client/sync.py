@@ -83,7 +83,8 @@ class Client:
         return self.send(protocol.sample(family, seed))
 
     def stream(self, plan_id: str) -> Iterator[results.PlanEvent]:
-        """The plan's events: a `GuessEvent`, then a `RefinedEvent` or a `FailedEvent`; then the stream ends."""
+        """The plan's events: a `GuessEvent`, a `FeasibleEvent` when the refiner has its first feasible plan while
+        the stream is open, then a `RefinedEvent` or a `FailedEvent`; then the stream ends."""
         try:
             with self._http.stream("GET", protocol.events_path(plan_id), timeout=protocol.stream_timeout(self.timeout)) as r:
                 if r.is_error:

@@ -27,8 +27,9 @@ def fragment(text: str | None) -> Any:
     return jsonio.fragment(text) if text else None
 
 
-def resource(row: dict[str, Any]) -> bytes:
-    """The plan resource from a store row, embedding the stored JSON as-is."""
+def resource(row: dict[str, Any], first_feasible: bytes | None = None) -> bytes:
+    """The plan resource from a store row, embedding the stored JSON as-is; first_feasible: the encoded first
+    feasible plan of a running job (`service.jobs.Job.running_feasible`)."""
     return jsonio.dumps({
         "id": row["id"],
         "status": row["status"],
@@ -37,6 +38,7 @@ def resource(row: dict[str, Any]) -> bytes:
         "scenario": fragment(row["scenario"]),
         "options": fragment(row["options"]),
         "guess": fragment(row["guess"]),
+        "first_feasible": fragment(first_feasible),
         "refined": fragment(row["refined"]),
         "timings": fragment(row["timings"]),
         "error": row["error"],

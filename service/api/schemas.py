@@ -206,11 +206,25 @@ class RefinedOut(BaseModel):
     solver: SolverOut
 
 
+class FirstFeasibleOut(BaseModel):
+    """The refiner's first feasible plan of a running plan, as soon as its worker reported it."""
+
+    states: list[list[list[float]]]
+    controls: list[list[list[float]]]
+    metrics: Metrics = Field(description="its fuel (`fuel`) and violations, all within tolerance")
+    first_feasible_ms: float = Field(description="from the start of the refinement to the plan's arrival")
+
+
 class TimingsOut(BaseModel):
+    """Milliseconds; null until the plan has got that far."""
+
     guess_ms: float
     queue_ms: float | None
     refine_ms: float | None
     total_ms: float | None
+    first_feasible_ms: float | None = Field(
+        None, description="from the start of the refinement (as `refine_ms`) to the refiner's first feasible plan "
+        "reaching the service; null while it has none, and for a plan that never had one")
 
 
 class PlanResource(BaseModel):
@@ -221,6 +235,9 @@ class PlanResource(BaseModel):
     scenario: Scenario = Field(description="the scenario with defaults resolved")
     options: PlanOptions
     guess: GuessOut | None
+    first_feasible: FirstFeasibleOut | None = Field(
+        description="the refiner's first feasible plan while the plan runs; null before it has one and once the plan "
+        "has ended (`refined` then holds the final plan, and `timings.first_feasible_ms` when the first came)")
     refined: RefinedOut | None = Field(description="null until the plan has succeeded")
     timings: TimingsOut
     error: str | None = Field(description="why the plan failed or was cancelled")

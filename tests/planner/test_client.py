@@ -13,7 +13,7 @@ import httpx
 import numpy as np
 import pytest
 
-from planner import Metrics, SolverStatus, evaluate, sample
+from planner import Metrics, SolverStatus, evaluate, load_scenario, sample
 from planner.cli import main
 from planner.client import (
     AsyncClient,
@@ -21,6 +21,7 @@ from planner.client import (
     Conflict,
     ConnectionFailed,
     FailedEvent,
+    FeasibleEvent,
     GuessEvent,
     InvalidInput,
     JobStatus,
@@ -36,13 +37,15 @@ from planner.client.sse import ServerSentEvent, SSEDecoder
 from planner.plan import Plan
 from service.core.status import JobStatus as ServiceJobStatus
 from tests.cases import small
-from tests.service.slow import slow
+from tests.service.slow import feasible_then_waiting, slow
 from tests.service.test_e2e import SLOW, Server, free_port
 
 pytestmark = pytest.mark.e2e
 KEY = "mission-key"
 STILL_RUNNING_S = 0.5  # a wait bound for a plan that never ends by itself; no test waits for it to pass
 DONE_WITHIN_S = 60  # a bound for a small real plan, never an expected duration
+SUCCEEDED_EVENTS = [GuessEvent, RefinedEvent]  # the stream of a plan that ended before it opened ...
+SUCCEEDED_EVENTS_SEEN_EARLY = [GuessEvent, FeasibleEvent, RefinedEvent]  # ... or that still ran then
 
 
 @pytest.fixture(scope="module")
@@ -154,9 +157,9 @@ def test_solve_sample_and_models_answer_typed_results(client):
 def test_events_of_a_plan_that_succeeds_are_the_guess_then_the_refined_plan(client):
     handle = client.submit(small(5))
     events = list(handle.events())
-    assert [type(e) for e in events] == [GuessEvent, RefinedEvent]
+    assert [type(e) for e in events] in (SUCCEEDED_EVENTS, SUCCEEDED_EVENTS_SEEN_EARLY)
     np.testing.assert_array_equal(events[0].guess.states, handle.guess.states)
-    done = events[1]
+    done = events[-1]
     assert done.id == handle.id and done.status is JobStatus.SUCCEEDED
     np.testing.assert_array_equal(done.refined.states, handle.wait(DONE_WITHIN_S).refined.states)
 
@@ -169,6 +172,24 @@ def test_events_of_a_cancelled_plan_end_with_a_failed_event_and_the_reason(clien
             assert held.cancel().status is JobStatus.CANCELLED
     assert [type(e) for e in events] == [GuessEvent, FailedEvent]
     assert events[1].status is JobStatus.CANCELLED and "cancel" in events[1].error
+
+
+def test_a_running_plans_first_feasible_plan_comes_typed_in_its_events_and_its_resource(client):
+    scenario = feasible_then_waiting(4)  # reports a first feasible plan, then runs until it is stopped
+    handle = client.submit(scenario)
+    events = []
+    for event in handle.events():
+        events.append(event)
+        if isinstance(event, FeasibleEvent):
+            plan = handle.refresh()
+            assert plan.status is JobStatus.RUNNING and plan.first_feasible is not None
+            assert plan.timings.first_feasible_ms == plan.first_feasible.first_feasible_ms
+            handle.cancel()
+    assert [type(e) for e in events] == [GuessEvent, FeasibleEvent, FailedEvent]
+    first = events[1].first_feasible
+    assert events[1].id == handle.id and isinstance(first.states, np.ndarray) and isinstance(first.metrics, Metrics)
+    assert first.metrics.feasible and evaluate(load_scenario(scenario), first.states, first.controls).feasible
+    assert events[2].timings.first_feasible_ms == first.first_feasible_ms > 0
 
 
 def test_wait_with_a_timeout_raises_wait_timeout_while_the_plan_runs_on(held):
@@ -236,9 +257,9 @@ async def test_the_async_client_submits_streams_waits_and_cancels(url):
         assert await c.sample("di2d-1", 0) == sample("di2d-1", 0)
         handle = await c.submit(small(8))
         events = [e async for e in handle.events()]
-        assert [type(e) for e in events] == [GuessEvent, RefinedEvent]
+        assert [type(e) for e in events] in (SUCCEEDED_EVENTS, SUCCEEDED_EVENTS_SEEN_EARLY)
         plan = await handle.wait(DONE_WITHIN_S)
-        assert plan.status is JobStatus.SUCCEEDED and plan.refined.metrics == events[1].refined.metrics
+        assert plan.status is JobStatus.SUCCEEDED and plan.refined.metrics == events[-1].refined.metrics
         held = await c.submit(slow())
         with pytest.raises(WaitTimeout):
             await held.wait(STILL_RUNNING_S)

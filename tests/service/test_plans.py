@@ -40,8 +40,10 @@ async def test_post_plan_answers_202_with_guess_then_long_poll_gives_feasible_re
     assert refined["metrics"]["feasible"] is True
     if guess["metrics"]["feasible"]:
         assert refined["metrics"]["fuel"] <= guess["metrics"]["fuel"] * (1 + 1e-9)
-    assert set(done["timings"]) == {"guess_ms", "queue_ms", "refine_ms", "total_ms"}
+    assert set(done["timings"]) == {"guess_ms", "queue_ms", "refine_ms", "total_ms", "first_feasible_ms"}
     assert all(v is not None and v >= 0 for v in done["timings"].values())
+    assert done["timings"]["first_feasible_ms"] <= done["timings"]["refine_ms"]
+    assert done["first_feasible"] is None  # shown while the plan runs; `refined` holds the final plan
     assert done["created"].endswith("Z") and done["updated"] >= done["created"]
 
 
@@ -128,10 +130,10 @@ async def test_sse_sends_guess_then_refined_then_ends(client):
     assert r.status_code == 200
     assert r.headers["content-type"].startswith("text/event-stream")
     events, data = _events(r.text)
-    assert events == ["guess", "refined"]
+    assert events in (["guess", "refined"], ["guess", "feasible", "refined"])  # `feasible` if the stream opened in time
     assert data[0]["source"] and np.shape(data[0]["states"]) == (1, 11, 4)
-    assert data[1]["id"] == plan_id and data[1]["status"] == JobStatus.SUCCEEDED
-    assert data[1]["refined"]["metrics"]["feasible"] is True
+    assert data[-1]["id"] == plan_id and data[-1]["status"] == JobStatus.SUCCEEDED
+    assert data[-1]["refined"]["metrics"]["feasible"] is True
 
 
 async def test_sse_sends_failed_for_a_cancelled_plan(client):

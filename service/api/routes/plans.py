@@ -1,7 +1,11 @@
-"""Plans: POST /v1/plans (202 with the guess), GET (long-poll), events (SSE), plot, DELETE (cancel)."""
+"""Plans: POST /v1/plans (202 with the guess), GET (long-poll), events (SSE), plot, DELETE (cancel).
+
+A running plan's first feasible plan, once its worker has reported one, is shown by GET (`first_feasible`)
+and sent on the event stream as its own event, between the guess and the final plan."""
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import AsyncIterator
 from typing import Annotated
 
@@ -16,8 +20,9 @@ from service.api.encoding import JSON, fragment, resource, sse
 from service.api.errors import BODY_ERRORS
 from service.api.guard import guarded_router
 from service.api.offload import sized
-from service.core.shutdown import Stopping
+from service.core.shutdown import Shutdown, Stopping
 from service.core.status import JobStatus
+from service.jobs import Job
 from service.plot import PlotRenderer, PlotsBusy
 
 SSE_KEEPALIVE_S = 15.0  # below common proxy idle timeouts, so a long refinement keeps its stream open
@@ -61,12 +66,39 @@ async def get_plan(svc: State, plan_id: PlanId, shutdown: Stopping, wait: Wait =
         await shutdown.wait_for(job.done, min(wait, svc.settings.max_wait_s))
         if shutdown.begun and not job.done.is_set():
             raise HTTPException(503, INTERRUPTED, headers={"Retry-After": str(RESTART_RETRY_AFTER_S)})
-    return Response(resource(find_row(svc, plan_id)), media_type=JSON)
+    row = find_row(svc, plan_id)
+    return Response(resource(row, job.running_feasible() if job is not None else None), media_type=JSON)
+
+
+async def _keep_alive_until(event: asyncio.Event, shutdown: Shutdown) -> AsyncIterator[bytes]:
+    """Keep-alive comments every SSE_KEEPALIVE_S until `event` is set or the shutdown begins."""
+    while not event.is_set() and not shutdown.begun:
+        await shutdown.wait_for(event, SSE_KEEPALIVE_S)
+        if not event.is_set() and not shutdown.begun:
+            yield b": keep-alive\n\n"
+
+
+async def _live_events(job: Job, shutdown: Shutdown) -> AsyncIterator[bytes]:
+    """A live job's frames until it ends or the shutdown begins: keep-alives, and its first feasible plan when it
+    has one (`feasible`)."""
+    async for frame in _keep_alive_until(job.settled, shutdown):
+        yield frame
+    if job.first_feasible is not None:  # also when the job ended meanwhile: the stream keeps its order of events
+        yield sse("feasible", jsonio.dumps({"id": job.id, "first_feasible": fragment(job.first_feasible)}))
+    async for frame in _keep_alive_until(job.done, shutdown):
+        yield frame
 
 
 @router.get(
     "/{plan_id}/events",
-    summary="Server-Sent Events: `guess`, then `refined` or `failed` (or `shutdown`), then the stream ends",
+    summary="Server-Sent Events: `guess`, `feasible` (the first feasible plan, while the plan runs), then `refined` "
+            "or `failed` (or `shutdown`), then the stream ends",
+    description=("`guess`: the guess section (null when the plan has none). `feasible`: `{\"id\", \"first_feasible\": "
+                 "{\"states\", \"controls\", \"metrics\", \"first_feasible_ms\"}}`, the refiner's first feasible plan "
+                 "(its fuel in `metrics.fuel`), sent once, as soon as the worker reports it, to a stream open then. "
+                 "`refined`: `{\"id\", \"status\", \"refined\", \"timings\"}`. `failed`: `{\"id\", \"status\", "
+                 "\"error\", \"timings\"}`. `shutdown`: `{\"id\", \"status\", \"error\"}`. A comment line keeps the "
+                 "connection alive while the plan runs."),
     response_class=StreamingResponse,
     responses={200: {"content": {"text/event-stream": {}}}, 404: {"model": schemas.ErrorAnswer}},
 )
@@ -74,14 +106,12 @@ async def plan_events(svc: State, plan_id: PlanId, first: PlanRow, shutdown: Sto
     async def stream() -> AsyncIterator[bytes]:
         yield sse("guess", first["guess"] or "null")
         job = svc.jobs.live(plan_id)
-        while job is not None and not job.done.is_set():
-            await shutdown.wait_for(job.done, SSE_KEEPALIVE_S)
-            if job.done.is_set():
-                break
-            if shutdown.begun:
+        if job is not None:
+            async for frame in _live_events(job, shutdown):
+                yield frame
+            if not job.done.is_set():  # the shutdown came first
                 yield sse("shutdown", jsonio.dumps({"id": plan_id, "status": job.status, "error": INTERRUPTED}))
                 return
-            yield b": keep-alive\n\n"
         row = svc.store.get(plan_id)
         if row is not None and row["status"] == JobStatus.SUCCEEDED:
             yield sse("refined", jsonio.dumps({"id": plan_id, "status": JobStatus.SUCCEEDED,
