@@ -38,11 +38,11 @@ def _with(path: tuple, value) -> dict:
         (b'{"options": {}}', 422, ["body", "scenario"]),
         (jsonio.dumps({**GOOD, "extra": 1}), 422, ["body", "extra"]),
         (jsonio.dumps(_with(("scenario", "horizon"), "ten")), 422, ["body", "scenario", "horizon"]),
-        (jsonio.dumps(_with(("scenario", "horizon"), 401)), 422, ["body", "scenario", "horizon"]),
+        (jsonio.dumps(_with(("scenario", "horizon"), 1001)), 422, ["body", "scenario", "horizon"]),
         (jsonio.dumps(_with(("scenario", "dt"), -1)), 422, ["body", "scenario", "dt"]),
         (jsonio.dumps(_with(("scenario", "agents"), [{"start": [0, 0, 0], "goal": [1, 1, 0, 0]}])), 422,
          ["body", "scenario", "agents", 0, "start"]),
-        (jsonio.dumps(_with(("scenario", "agents"), [{"start": [0, 0, 0, 0], "goal": [1, 1, 0, 0]}] * 51)), 422,
+        (jsonio.dumps(_with(("scenario", "agents"), [{"start": [0, 0, 0, 0], "goal": [1, 1, 0, 0]}] * 1001)), 422,
          ["body", "scenario", "agents"]),
         (jsonio.dumps({**GOOD, "options": {"max_iterations": 0}}), 422, ["body", "options", "max_iterations"]),
         (jsonio.dumps({**GOOD, "options": {"timeout_s": 1e6}}), 422, ["body", "options", "timeout_s"]),
@@ -84,15 +84,15 @@ async def test_the_service_limits_apply_inside_the_scenario(tmp_path):
 
 
 async def test_raised_limits_admit_larger_scenarios_everywhere(tmp_path):
-    big = {**small(), "horizon": 450}  # past the library's default limit of 400 steps
-    async with Running(make_settings(tmp_path, max_horizon=500)) as c:
+    big = {**small(), "horizon": 1010}  # past the library's default limit of 1000 steps
+    async with Running(make_settings(tmp_path, max_horizon=1020)) as c:
         r = await c.post("/v1/guess", json={"scenario": big})
-        assert r.status_code == 200 and len(r.json()["guess"]["states"][0]) == 451
-        plan_id = (await c.post("/v1/plans", json={"scenario": {**slow(), "horizon": 450}})).json()["id"]
+        assert r.status_code == 200 and len(r.json()["guess"]["states"][0]) == 1011
+        plan_id = (await c.post("/v1/plans", json={"scenario": {**slow(), "horizon": 1010}})).json()["id"]
         assert (await c.get(f"/v1/plans/{plan_id}/plot.png")).status_code == 200
         await c.delete(f"/v1/plans/{plan_id}")
     out = refine_job(big, None, None, 1, 0.5)  # what a worker runs: no second check against default limits
-    assert np.shape(out["states"]) == (1, 451, 4) and out["solver"]["status"] in set(SolverStatus)
+    assert np.shape(out["states"]) == (1, 1011, 4) and out["solver"]["status"] in set(SolverStatus)
 
 
 async def test_form_encoded_body_answers_415(client):

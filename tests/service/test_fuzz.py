@@ -67,6 +67,9 @@ OFF: tuple[Off, ...] = (
     Off("positive_data_acceptance", SCENARIO_BODIES, "a scenario has cross-field rules JSON Schema cannot state "
         "(vector lengths set by the dynamics, starts and goals clear of obstacles, arrays shaped by the horizon); "
         "the 422 names the field, and negative_data_rejection still runs"),
+    Off("positive_data_acceptance", ("GET /v1/scenarios/sample",), "`agents` is required by the scalable families "
+        "and refused by the paper's fixed-size ones, a rule between two query parameters that JSON Schema cannot "
+        "state; the 422 names `agents`"),
 )
 # Requests the fuzzer once failed on, replayed with the check that failed: each must pass now.
 FOUND: tuple[Off, ...] = (
