@@ -137,10 +137,11 @@ def _lp_rounds(state: RunState, z: np.ndarray) -> list[Candidate]:
     construction, and the last one is a KKT point of the problem. Empty when no feasible plan came of it."""
     p = state.problem
     start = state.candidate(z)
-    # Under a time limit the rounds must end by the promise; the first LP costs about a factorization or more.
-    result = polish_plan(p.scenario, start.states, start.controls, deadline=state.promise,
+    # Under a time limit the rounds must end by the deadline (the grace is for finishing the answer); the first
+    # LP costs a few factorizations.
+    result = polish_plan(p.scenario, start.states, start.controls, deadline=state.deadline,
                          first_round_s=LP_PER_FACTORIZATION * state.qp.refactor_s)
-    if result.status == "time_limit" or state.past_deadline():
+    if result.cut or state.past_deadline():
         state.late = True  # the rounds stopped at the deadline
     state.history.append(IterationRecord(len(state.history) + 1, result.fuel, 0.0, float("nan"), 0,
                                          f"exact LP rounds: {result.rounds} ({result.status})"))

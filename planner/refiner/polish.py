@@ -89,6 +89,7 @@ class PolishResult:
     rows: int
     status: str
     metrics: Metrics
+    cut: bool = False  # the deadline stopped the rounds before the fuel settled
 
     @property
     def reduction(self) -> float:
@@ -292,10 +293,11 @@ def polish_plan(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *,
     done = solves = rows = 0
     status = "optimal"
     round_s = first_round_s
+    cut = False
     for _ in range(rounds):
         t_round = time.perf_counter()
         if deadline is not None and t_round + round_s > deadline:
-            status = status if done else "time_limit"
+            status, cut = (status if done else "time_limit"), True
             break
         new_states, new_controls, n_solves, rows, lp_status = _polish_round(lp, base, buffer, margin)
         solves += n_solves
@@ -316,7 +318,7 @@ def polish_plan(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *,
         if settled:
             break
     plan = best or (None, None)
-    return PolishResult(*plan, given.fuel, best_metrics.fuel, done, solves, rows, status, best_metrics)
+    return PolishResult(*plan, given.fuel, best_metrics.fuel, done, solves, rows, status, best_metrics, cut)
 
 
 def polish(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *, rounds: int = ROUNDS,

@@ -122,7 +122,8 @@ class RunState:
         """One OSQP solve (`QP.solve`), bounded by OSQP's own time_limit at the deadline (until_promise: at the
         promise) when the run has a time limit; unlimited runs solve exactly as `QP.solve` does."""
         if self.deadline is not None:
-            end = self.promise if until_promise else self.deadline
+            # A solve until the promise leaves room to finish its plan (twice the last candidate's time).
+            end = self.promise - 2 * self.candidate_s if until_promise else self.deadline
             self.qp.update_settings(time_limit=max(end - time.perf_counter(), OSQP_MIN_TIME_S))
         return self.qp.solve()
 
