@@ -398,9 +398,9 @@ def table_scale() -> str:
     header = ["family", "N", "s, median (feasible/runs)", "baseline s (feasible/runs)", "time / baseline",
               "fuel / baseline", "peak RSS MB", "statuses"]
     note = ("Paper rows: medians over their seeds, and the medians of the per-instance time and fuel ratios. "
-            f"Swarm rows: cold starts, medians over the seeds run (sizes from {doc.get('large')} on: {doc.get('large_seeds')} "
-            f"seed); a run past {_g(doc.get('timeout_s') or 0)} s is killed. Baseline: `{doc.get('baseline')}`, "
-            "each run next to ours.\n\n")
+            f"Swarm rows: cold starts, medians over the seeds run (from {', '.join(doc.get('large') or ['–'])} agents "
+            f"on: {doc.get('large_seeds')} seed); a run past {_g(doc.get('timeout_s') or 0)} s is killed. Baseline: "
+            f"{doc.get('baseline_commit') or doc.get('baseline')}, each run next to ours.\n\n")
     return _table(header, rows) + "\n" + note + _sources([_source(path, doc)]) + "\n"
 
 
