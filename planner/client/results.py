@@ -160,7 +160,8 @@ def metrics(doc: dict[str, Any]) -> Metrics:
 
 def guess(doc: dict[str, Any]) -> Guess:
     return Guess(doc["source"], doc.get("family"), doc.get("model"), _array(doc["states"]), _array(doc["controls"]),
-                 metrics(doc["metrics"]), float(doc.get("latency_ms") or 0.0), doc.get("message") or "")
+                 metrics(doc["metrics"]), float(doc.get("latency_ms") or 0.0), doc.get("message") or "",
+                 doc.get("reason") or "")
 
 
 def refined(doc: dict[str, Any]) -> RefinedPlan:
