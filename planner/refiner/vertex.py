@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 from itertools import combinations
+from math import comb
 from typing import NamedTuple
 
 import numpy as np
@@ -27,6 +28,7 @@ from planner.refiner.settings import RefinerSettings, VertexSettings
 from planner.scenario import Scenario
 
 SUBSET_CACHE = 128  # (k, r) index arrays of subsets kept: few distinct sizes occur
+MAX_SUBSETS = 100_000  # more subsets than this are not tried (their arrays alone would take gigabytes)
 TANGENT_ROUNDS = 6  # active-set corrections at most: each adds, releases or re-takes the normals of half-spaces
 MOVED = 1e-12  # a vertex that moved less than this (relative to u_max) is the one before
 VIOLATED = 1e-9  # a half-space violated by more than this (relative) joins the tight set
@@ -229,6 +231,8 @@ def best_subset(g: np.ndarray, support: np.ndarray, rest: np.ndarray, u_max: flo
     # A vertex has as many nonzero free controls as the terminal equations have rank (below nx for an
     # in-plane CWH transfer, whose out-of-plane rows are zero).
     rank = np.linalg.matrix_rank(g[:, support])
+    if comb(support.size, rank) > MAX_SUBSETS:
+        return None  # a long horizon's iterate with many burns: too many subsets to try, no vertex
     subsets = support[_subsets(support.size, rank)]  # (C, rank)
     m = g[:, subsets].transpose(1, 0, 2)  # (C, nx, rank)
     # Least squares on each subset by its normal equations, batched (a tiny ridge keeps singular subsets
