@@ -114,11 +114,17 @@ class KeepRunning:
                 return
 
 
+FUZZ_MAX_AGENTS, FUZZ_MAX_HORIZON, FUZZ_MAX_OBSTACLES = 12, 100, 10  # size caps under fuzzing (100 steps: the PRO samples)
+
+
 def _service(**settings: Any) -> tuple[KeepRunning, Any]:
     """A service and its document's schemathesis schema. Built at import, which is cheap: nothing starts until
     the first call. The store is in memory: nothing outlives the module."""
+    # Small size caps keep every generated scenario cheap to guess, sample and refine (the document states the
+    # caps, so the fuzzer stays within them); the contract checked is the same at any cap.
+    caps = {"max_agents": FUZZ_MAX_AGENTS, "max_horizon": FUZZ_MAX_HORIZON, "max_obstacles": FUZZ_MAX_OBSTACLES}
     svc = KeepRunning(create_app(Settings(store_path=":memory:", workers=2, queue_size=8, job_timeout_s=JOB_TIMEOUT_S,
-                                          max_wait_s=MAX_WAIT_S, **settings)))
+                                          max_wait_s=MAX_WAIT_S, **caps, **settings)))
     loaded = schemathesis.openapi.from_dict(svc.app.openapi(), config=_config())
     loaded.app = svc  # what from_asgi sets; from_asgi itself would start the service at import to read the document
     return svc, loaded
