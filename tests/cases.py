@@ -1,5 +1,6 @@
 """Plain helpers shared by the tests: scenarios, scenario builders and closed-form references."""
 
+import json
 import math
 
 import numpy as np
@@ -95,3 +96,15 @@ def lstsq_controls(scenario: Scenario, states: np.ndarray) -> np.ndarray:
     a, b = discrete(scenario)
     return np.array([[np.linalg.lstsq(b, x1 - a @ x0, rcond=None)[0] for x0, x1 in zip(xs[:-1], xs[1:], strict=True)]
                      for xs in states])
+
+
+def solved_by_cli(tmp_path, capsys, scenario: dict, *args: str) -> dict:
+    """The plan document `planner solve` writes for the scenario (JSON data), with the given options; its files
+    are solve-in.json and solve-out.json in tmp_path."""
+    from planner.cli import main
+
+    scen, plan = tmp_path / "solve-in.json", tmp_path / "solve-out.json"
+    scen.write_text(json.dumps(scenario))
+    assert main(["solve", str(scen), *args, "-o", str(plan)]) == 0
+    capsys.readouterr()
+    return json.loads(plan.read_text())

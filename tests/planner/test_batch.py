@@ -15,6 +15,7 @@ from planner import sample  # noqa: E402
 from planner.batch.engine import Item, map_to_files, write_atomically, write_json  # noqa: E402
 from planner.batch.plans import scenario_items  # noqa: E402
 from planner.cli import main  # noqa: E402
+from tests.cases import solved_by_cli  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -48,15 +49,6 @@ def _batch(capsys, *argv: str, progress: bool = False) -> tuple[int, str]:
     return code, capsys.readouterr().err
 
 
-def _solved(tmp_path, capsys, scenario: dict, *argv: str) -> dict:
-    """`planner solve`'s plan document for the scenario."""
-    scen, plan = tmp_path / "solve-in.json", tmp_path / "solve-out.json"
-    scen.write_text(json.dumps(scenario))
-    assert main(["solve", str(scen), *argv, "-o", str(plan)]) == 0
-    capsys.readouterr()
-    return json.loads(plan.read_text())
-
-
 def test_a_local_two_worker_cluster_writes_the_plans_planner_solve_writes(tmp_path, capsys, head_on_swap):
     scenarios, plans = _folder(tmp_path, head_on_swap)
     code, err = _batch(capsys, str(scenarios), "-o", str(plans), "--workers", "2", progress=True)
@@ -65,7 +57,7 @@ def test_a_local_two_worker_cluster_writes_the_plans_planner_solve_writes(tmp_pa
     assert {p.name for p in plans.iterdir()} == {f"{n}.json" for n in NAMES}  # no temporary or error files
     for name in NAMES:
         doc = json.loads((plans / f"{name}.json").read_text())
-        want = _solved(tmp_path, capsys, doc["scenario"])
+        want = solved_by_cli(tmp_path, capsys, doc["scenario"])
         assert set(doc) == set(want) and doc["scenario"] == want["scenario"]
         assert doc["solver"]["status"] == want["solver"]["status"] == "converged"
         assert doc["solver"]["init"] == want["solver"]["init"] == "interpolation"
@@ -88,7 +80,7 @@ def test_a_rerun_skips_finished_plans_and_force_redoes_them(tmp_path, capsys, sc
     assert code == 0 and "5 done, 0 skipped (output exists), 0 failed" in err
     doc = json.loads((plans / "one-1.json").read_text())
     assert doc["solver"]["init"] == "mlp" and doc["solver"]["warm_started"]  # the shipped di2d-1 model, on the workers
-    want = _solved(tmp_path, capsys, doc["scenario"], "--init", "mlp")
+    want = solved_by_cli(tmp_path, capsys, doc["scenario"], "--init", "mlp")
     assert doc["metrics"] == want["metrics"] and doc["solver"]["iterations"] == want["solver"]["iterations"]
 
 

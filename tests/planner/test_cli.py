@@ -10,14 +10,7 @@ import pytest
 from planner import evaluate, load_scenario, sample
 from planner.cli import main
 from planner.guesses import guess, interpolation
-
-
-def _solve(tmp_path, capsys, scenario: dict, *args: str) -> dict:
-    scen, plan = tmp_path / "s.json", tmp_path / "p.json"
-    scen.write_text(json.dumps(scenario))
-    assert main(["solve", str(scen), *args, "-o", str(plan)]) == 0
-    capsys.readouterr()
-    return json.loads(plan.read_text())
+from tests.cases import solved_by_cli
 
 
 def test_sample_solve_evaluate_plot_round_trip(tmp_path, capsys):
@@ -44,7 +37,7 @@ def test_sample_solve_evaluate_plot_round_trip(tmp_path, capsys):
 def test_solve_from_a_networks_guess_is_warm_started(tmp_path, capsys):
     scenario = sample("di2d-1", 3)
     assert guess(scenario).source == "mlp"  # the shipped di2d-1 model covers it
-    doc = _solve(tmp_path, capsys, scenario.model_dump(mode="json"), "--init", "mlp")
+    doc = solved_by_cli(tmp_path, capsys, scenario.model_dump(mode="json"), "--init", "mlp")
     assert doc["solver"]["init"] == "mlp" and doc["solver"]["warm_started"] is True
     assert doc["metrics"]["feasible"] is True
 
@@ -52,17 +45,17 @@ def test_solve_from_a_networks_guess_is_warm_started(tmp_path, capsys):
 def test_solve_with_init_mlp_and_no_model_refines_from_the_cold_start(tmp_path, capsys):
     uncovered = {**sample("di2d-1", 3).model_dump(mode="json"), "horizon": 12}  # the model plans 10 steps
     assert guess(load_scenario(uncovered)).source == "interpolation"
-    doc = _solve(tmp_path, capsys, uncovered, "--init", "mlp")
+    doc = solved_by_cli(tmp_path, capsys, uncovered, "--init", "mlp")
     assert doc["solver"]["init"] == "interpolation"
     assert doc["solver"]["warm_started"] is False  # the straight line is no warm start
-    cold = _solve(tmp_path, capsys, uncovered)
+    cold = solved_by_cli(tmp_path, capsys, uncovered)
     assert doc["solver"]["iterations"] == cold["solver"]["iterations"]
     assert doc["metrics"]["fuel"] == cold["metrics"]["fuel"]  # the same run as the default cold start
 
 
 def test_solve_with_an_empty_model_folder_falls_back_to_the_cold_start(tmp_path, capsys):
     (tmp_path / "none").mkdir()
-    doc = _solve(tmp_path, capsys, sample("di2d-1", 3).model_dump(mode="json"), "--init", "mlp",
+    doc = solved_by_cli(tmp_path, capsys, sample("di2d-1", 3).model_dump(mode="json"), "--init", "mlp",
                  "--models", str(tmp_path / "none"))
     assert doc["solver"]["init"] == "interpolation" and doc["solver"]["warm_started"] is False
 
