@@ -16,6 +16,7 @@ records. A results file that is absent gives a one-line note instead of a table.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import re
 import sys
@@ -420,6 +421,36 @@ def table_time_limit() -> str:
     return _table(header, rows) + "\n" + _sources([_source(path, doc)]) + "\n"
 
 
+def _bench_module(name: str):
+    """The module bench/<name>.py, loaded by path: bench/ is no package, and the tests load this file by path."""
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", Path(__file__).with_name(f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+LEARNED_JSON = RESULTS / "learned.json"
+LEARNED = _bench_module("learned_tables")
+LEARNED_TABLES = {  # table name -> (function of bench/learned_tables.py, the section of learned.json it needs)
+    "learned-coverage": ("coverage", "coverage"),
+    "learned-quality": ("quality", "cases"),
+    "learned-hybrid": ("hybrid", "cases"),
+    "learned-latency": ("latency", "latency"),
+}
+
+
+def _learned_table(function: str, section: str) -> Callable[[], str]:
+    def make() -> str:
+        doc = _load(LEARNED_JSON)
+        if doc is None:
+            return _missing(LEARNED_JSON, "`python bench/learned.py`")
+        if section not in doc:
+            return f"No results yet: `{_rel(LEARNED_JSON)}` has no {section} section (`python bench/learned.py`).\n"
+        return getattr(LEARNED, function)(doc, _g, _table) + _sources([_source(LEARNED_JSON, doc)]) + "\n"
+
+    return make
+
+
 TABLES: dict[str, Callable[[], str]] = {
     "headline": table_headline,
     "solver": table_solver,
@@ -433,13 +464,14 @@ TABLES: dict[str, Callable[[], str]] = {
     "soak": table_soak,
     "scale": table_scale,
     "time-limit": table_time_limit,
+    **{name: _learned_table(*spec) for name, spec in LEARNED_TABLES.items()},
 }
 
 # The tables each document must carry (more may be added anywhere with a marker pair).
 REQUIRED = {
     "README.md": ("headline",),
     "docs/benchmarks.md": ("solver", "hybrid", "service-latency", "service-breakdown", "service-throughput",
-                           "datagen", "loadtest", "container", "soak", "scale", "time-limit"),
+                           "datagen", "loadtest", "container", "soak", "scale", "time-limit", *LEARNED_TABLES),
 }
 
 
