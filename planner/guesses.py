@@ -1,14 +1,25 @@
-"""Initial iterates for the refiner: the cold starts (straight line; minimum-energy transfer) and the learned (MLP) guess.
+"""Initial iterates for the refiner: the cold starts (straight line; minimum-energy transfer) and the learned guess.
 
-`guess(scenario)` picks the model that serves the scenario: a `default` model whose signature matches it
-(dynamics, agent count, horizon, dt, obstacle count) and whose card's domain holds it (the ranges of the
-training distribution: positions, velocities, u_max, required distances, radii; `planner.learning.domain`).
-It runs the network, finishes its plan exactly (`planner.refiner.finish.finish`: controls within u_max,
-x(T) on the goal, states rolled out with the exact dynamics) and compares it with the straight line by
-their exact metrics (`better`); the better is the guess. A scenario that no model serves gets the straight
-line (`interpolation`). `Guess.source` says which plan it is and `Guess.reason` why the fallback was
-given; `network_guess` is the network's finished plan without the comparison. Models are loaded once per
-model directory (`load_models`, cached); inference is a numpy forward pass (no torch at serving time).
+Two kinds of model serve guesses (`choose_model`), in this order:
+
+- a family model (`planner.learning.model`, an MLP for one fixed family): a `default` model whose signature
+  matches the scenario (dynamics, agent count, horizon, dt, obstacle count) and whose card's domain holds it
+  (the ranges of the training distribution: positions, velocities, u_max, required distances, radii;
+  `planner.learning.domain`);
+- else the general model of the scenario's dynamics class (`planner.learning.setmodel`, a set transformer:
+  2-D double integrator -> di2d, 3-D -> di3d, CWH -> cwh) whose card's domain holds it
+  (`planner.learning.setdomain.class_violation`: agent, obstacle and step counts and dimensionless shape).
+
+The network's plan is finished exactly (`planner.refiner.finish.finish`: controls within u_max, x(T) on the
+goal, states rolled out with the exact dynamics). A general model proposes several candidate plans
+(`SetModel.candidates`); they are ordered by a cheap analogue of the exact metrics (`candidate_order`:
+collision and obstacle shortfall, then fuel after clipping), and the first GENERAL_FINISHED of them are
+finished and the best by their exact metrics (`rank`) kept. The network's plan is then compared with the
+straight line by their exact metrics (`better`); the better is the guess. A scenario that no model serves gets the straight line
+(`interpolation`). `Guess.source` says which plan it is ("mlp": a network's plan, whichever kind of model;
+"interpolation": the straight line) and `Guess.reason` why the fallback was given; `network_guess` is the
+network's finished plan without the comparison. Models are loaded once per model directory (`load_models`,
+cached); inference is a numpy forward pass (no torch at serving time).
 """
 
 from __future__ import annotations
@@ -22,11 +33,13 @@ from pathlib import Path
 import numpy as np
 
 from planner.dynamics import discrete, horizon_maps
-from planner.metrics import Metrics, evaluate
+from planner.metrics import FEASIBILITY_TOL, Metrics, evaluate, state_scale
 from planner.scenario import Scenario
 
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parent / "models"  # package data: ships with the package
 SIGNATURE_RTOL = 1e-9  # dt and mean motion within this (relative) match: values written back from JSON still do
+GENERAL_FINISHED = 1  # a general model's candidates finished and evaluated exactly, best by candidate_order first:
+# its first is nearly always the best of all by the exact metrics, and each one more costs a full evaluation
 
 
 def interpolation(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
@@ -56,11 +69,12 @@ def controls_from_states(scenario: Scenario, states: np.ndarray) -> np.ndarray:
 
 @dataclass
 class Guess:
-    """An initial plan. source: "mlp" (a network's finished plan) or "interpolation" (the straight line);
-    family/model: the model used (None on fallback); states (N, T+1, nx); controls (N, T, nu); metrics of the
-    plan itself; latency_ms: compute time of the guess (model choice, network, finishing, both plans' metrics
-    and their comparison); reason: why the fallback was given, in one line ("" for a network's guess);
-    message: the same for a reader, with what was given instead."""
+    """An initial plan. source: "mlp" (a network's finished plan, from a family model or a general one) or
+    "interpolation" (the straight line); family: the model's family (a general model's: its dynamics class,
+    di2d, di3d or cwh), model: its name (both None on fallback); states (N, T+1, nx); controls (N, T, nu);
+    metrics of the plan itself; latency_ms: compute time of the guess (model choice, network, finishing, the
+    metrics and the comparison with the straight line); reason: why the fallback was given, in one line ("" for
+    a network's guess); message: the same for a reader, with what was given instead."""
 
     source: str
     family: str | None
@@ -86,7 +100,9 @@ class Guess:
 
 @dataclass
 class ModelInfo:
-    """What the service lists at /v1/models: the card's metadata, without the weights."""
+    """What the service lists at /v1/models: the card's metadata, without the weights. signature: a family
+    model's card signature (dynamics, dim, mean_motion, n_agents, horizon, dt, n_obstacles: the values it
+    must match); a general model's `general_signature` (ranges)."""
 
     name: str
     family: str
@@ -117,9 +133,12 @@ def single_thread():
 def load_models(model_dir: str | Path | None = None, reload: bool = False) -> list:
     """All models under model_dir (each a folder with card.json + model.safetensors), loaded once and cached.
 
-    Returns planner.learning.model.LoadedModel objects (`.name`, `.family`, `.card`, `.signature`), sorted
-    so that a family's role "default" model comes first. Folders without a card are ignored.
+    Returns family models (planner.learning.model.LoadedModel: `.name`, `.family`, `.card`, `.signature`) and
+    general ones (planner.learning.setmodel.SetModel, card architecture type "set": `.name`, `.family` (its
+    class), `.card`), sorted so that a family's role "default" model comes first. Folders without a card are
+    ignored.
     """
+    from planner.learning import setmodel
     from planner.learning.model import CARD, WEIGHTS, load
 
     root = DEFAULT_MODEL_DIR if model_dir is None else Path(model_dir).resolve()  # the default: resolved once
@@ -129,16 +148,34 @@ def load_models(model_dir: str | Path | None = None, reload: bool = False) -> li
             models = []
             if root.is_dir():
                 for card_path in sorted(root.glob(f"*/{CARD}")):
-                    if (card_path.parent / WEIGHTS).exists():
-                        models.append(load(card_path.parent))
-            rank = {"default": 0, "baseline": 1, "study": 2}
+                    folder = card_path.parent
+                    if (folder / WEIGHTS).exists():
+                        models.append(setmodel.load(folder) if setmodel.is_set_model(folder) else load(folder))
+            rank = {"default": 0, "general": 0, "baseline": 1, "study": 2}
             models.sort(key=lambda m: (m.family, rank.get(m.card.get("role"), 3), m.name))
             _CACHE[key] = models
         return _CACHE[key]
 
 
+def is_general(m) -> bool:
+    """Whether a loaded model is a general (set) model rather than a family model."""
+    return m.card.get("architecture", {}).get("type") == "set"
+
+
+def general_signature(card: dict) -> dict:
+    """What a general model takes, from its card's domain: dynamics and dim, and [low, high] ranges of the
+    agent, step and obstacle counts (CWH: of the orbits over the horizon too); any dt, any mean motion."""
+    dom = card["domain"]
+    sig = {"dynamics": dom["dynamics"], "dim": dom["dim"], "class": card["class"],
+           **{key: list(dom[key]) for key in ("n_agents", "horizon", "n_obstacles")}}
+    if dom.get("orbits") is not None:
+        sig["orbits"] = list(dom["orbits"])
+    return sig
+
+
 def model_infos(model_dir: str | Path | None = None) -> list[ModelInfo]:
-    return [ModelInfo(m.name, m.family, m.card.get("role", "default"), m.path, m.signature, m.card)
+    return [ModelInfo(m.name, m.family, m.card.get("role", "default"), m.path,
+                      general_signature(m.card) if is_general(m) else m.signature, m.card)
             for m in load_models(model_dir)]
 
 
@@ -186,19 +223,26 @@ def _no_model_reason(sig: dict, candidates: list) -> str:
     return "no model matches"  # unreachable while SIGNATURE_KEYS and signature_matches agree
 
 
-def choose_model(scenario: Scenario, model_dir: str | Path | None = None, name: str | None = None):
-    """(model, "") for the model that serves scenario: the first default model (or the one named) whose
-    signature matches and whose domain holds it; else (None, reason), the reason in one line."""
+def scenario_class(scenario: Scenario) -> str:
+    """The dynamics class of a scenario, as general models name it: di2d, di3d or cwh."""
+    if scenario.dynamics.model == "cwh":
+        return "cwh"
+    return f"di{scenario.dim}d"
+
+
+def _general_violation(m, scenario: Scenario) -> str | None:
+    from planner.learning.setdomain import class_violation
+
+    why = class_violation(m.domain, scenario)
+    return None if why is None else f"outside the {m.name} model's domain: {why}"
+
+
+def _family_choice(scenario: Scenario, candidates: list):
+    """(family model, "") among candidates whose signature matches and whose domain holds scenario, or
+    (None, reason)."""
     from planner.learning.domain import domain_violation
     from planner.learning.features import signature, signature_matches
 
-    models = load_models(model_dir)
-    if name is not None:
-        candidates = [m for m in models if m.name == name]
-        if not candidates:
-            return None, f"no model named {name!r}"
-    else:
-        candidates = [m for m in models if m.card.get("role", "default") == "default"]
     sig = signature(scenario)
     matching = [m for m in candidates if signature_matches(m.signature, sig)]
     if not matching:
@@ -210,6 +254,36 @@ def choose_model(scenario: Scenario, model_dir: str | Path | None = None, name: 
             return m, ""
         whys.append(f"{why} ({m.name})")
     return None, whys[0]
+
+
+def choose_model(scenario: Scenario, model_dir: str | Path | None = None, name: str | None = None):
+    """(model, "") for the model that serves scenario, else (None, reason), the reason in one line.
+
+    Unnamed: the first default family model whose signature matches and whose domain holds the scenario; else
+    the general model of its class (`scenario_class`) whose domain holds it; the reason is the general
+    model's where the class has one ("outside the di2d-general model's domain: n_agents 60 outside [1, 50]"),
+    else the family models'. Named (`name`): that model, family or general, if it serves the scenario."""
+    models = load_models(model_dir)
+    if name is not None:
+        named = [m for m in models if m.name == name]
+        if not named:
+            return None, f"no model named {name!r}"
+        if is_general(named[0]):
+            why = _general_violation(named[0], scenario)
+            return (named[0], "") if why is None else (None, why)
+        return _family_choice(scenario, named)
+    family = [m for m in models if not is_general(m) and m.card.get("role", "default") == "default"]
+    m, why = _family_choice(scenario, family)
+    if m is not None:
+        return m, ""
+    general = [g for g in models if is_general(g) and g.card.get("role") == "general"
+               and g.model_class == scenario_class(scenario)]
+    whys = []
+    for g in general:
+        if (general_why := _general_violation(g, scenario)) is None:
+            return g, ""
+        whys.append(general_why)
+    return None, whys[0] if whys else why
 
 
 def find_model(scenario: Scenario, model_dir: str | Path | None = None, name: str | None = None):
@@ -254,6 +328,48 @@ def _network_plan(m, scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
     return states, controls
 
 
+def candidate_order(scenario: Scenario, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+    """(M,) indices of M candidate plans (states (M, N, T+1, nx), controls (M, N, T, nu)), best first by a cheap
+    analogue of `rank`: the largest shortfall of an agent pair or an agent and an obstacle from the required
+    distance, relative to it (0 where within FEASIBILITY_TOL), then the fuel of the controls clipped to u_max.
+    A candidate meets the dynamics and boundary states already, and finishing changes one whose controls are
+    within u_max little, so this orders candidates much as their finished plans' exact metrics do, at a
+    fraction of the cost (one proximity query for all candidates)."""
+    from planner.proximity import near_pairs
+
+    s = scenario
+    m, n, steps = states.shape[:3]
+    pos = states[..., : s.dim]
+    shortfall = np.zeros(m)
+    if n > 1:  # the candidates' steps side by side: a pair's step k * (T+1) + t is candidate k's step t
+        i, j, t, dist = near_pairs(pos.transpose(1, 0, 2, 3).reshape(n, m * steps, s.dim), s.agent_separation)
+        np.maximum.at(shortfall, t // steps, 1.0 - dist / s.agent_separation)
+    if s.n_obstacles:
+        dist = np.linalg.norm(pos[:, :, None] - s.obstacle_centers[None, None, :, None], axis=-1)  # (M, N, K, T+1)
+        need = s.obstacle_separation[None, None, :, None]
+        shortfall = np.maximum(shortfall, (1.0 - dist / need).max(axis=(1, 2, 3)))
+    shortfall[shortfall <= FEASIBILITY_TOL] = 0.0
+    fuel = np.abs(np.clip(controls, -s.u_max, s.u_max)).sum(axis=(1, 2, 3))
+    return np.lexsort((fuel, shortfall))
+
+
+def _general_plan(m, scenario: Scenario) -> tuple[np.ndarray, np.ndarray, Metrics]:
+    """A general model's plan for scenario: its candidates ordered by `candidate_order`, the first
+    GENERAL_FINISHED finished exactly (x(T) pinned to the goal), the best by `rank` of their exact metrics."""
+    from planner.refiner.finish import finish
+
+    states, controls = m.candidates(scenario)
+    maps = horizon_maps(scenario)
+    best = None
+    for k in candidate_order(scenario, states, controls)[:GENERAL_FINISHED]:
+        plan_states, plan_controls = finish(scenario, controls[k], maps)
+        plan_states[:, -1] = scenario.goals
+        metrics = evaluate(scenario, plan_states, plan_controls)
+        if best is None or rank(metrics) < rank(best[2]):
+            best = (plan_states, plan_controls, metrics)
+    return best
+
+
 def _line(scenario: Scenario, t0: float, reason: str, message: str) -> Guess:
     states, controls = interpolation(scenario)
     metrics = evaluate(scenario, states, controls)
@@ -271,9 +387,21 @@ def network_guess(scenario: Scenario, model_dir: str | Path | None = None, model
         lead = f"no model named {model!r} matches" if model else "no model covers this scenario"
         return _line(scenario, t0, why, f"{lead}: {why}; straight-line interpolation")
     with single_thread():
-        states, controls = _network_plan(m, scenario)
-        metrics = evaluate(scenario, states, controls)
+        if is_general(m):
+            states, controls, metrics = _general_plan(m, scenario)
+        else:
+            states, controls = _network_plan(m, scenario)
+            metrics = evaluate(scenario, states, controls)
     return Guess("mlp", m.family, m.name, states, controls, metrics, (time.perf_counter() - t0) * 1e3)
+
+
+def _breaks_dynamics(scenario: Scenario, states: np.ndarray, controls: np.ndarray) -> bool:
+    """Whether a plan's dynamics residual alone makes it infeasible, measured as `planner.metrics.evaluate`
+    measures it (relative to the state scale): a feasible plan then beats it by `rank` whatever its other
+    metrics, so the straight line (a rest-to-rest line breaks the dynamics) need not be evaluated in full."""
+    a, b = discrete(scenario)
+    residual = np.abs(states[:, 1:] - states[:, :-1] @ a.T - controls @ b.T)
+    return bool((residual / state_scale(scenario)).max(initial=0.0) > FEASIBILITY_TOL)
 
 
 def guess(scenario: Scenario, model_dir: str | Path | None = None, model: str | None = None) -> Guess:
@@ -285,6 +413,9 @@ def guess(scenario: Scenario, model_dir: str | Path | None = None, model: str | 
         return g
     with single_thread():
         states, controls = interpolation(scenario)
+        if g.metrics.feasible and _breaks_dynamics(scenario, states, controls):  # the network's plan wins by rank
+            g.latency_ms = (time.perf_counter() - t0) * 1e3
+            return g
         metrics = evaluate(scenario, states, controls)
     if why := better(g.metrics, metrics):
         why = f"{why} ({g.model})"

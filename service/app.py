@@ -19,6 +19,7 @@ from starlette.middleware.cors import CORSMiddleware
 from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from planner import FAMILIES, sample
+from planner.learning.distribution import sample_class
 from service import worker
 from service.api import errors, schemas
 from service.api.routes import ROUTERS
@@ -55,14 +56,17 @@ def limit_blas_threads(n: int) -> None:
 
 
 def _load_models(svc: ServiceState) -> None:
-    """Load the models and pay each family's first-call costs (matrix exponentials, warm-up) before traffic;
-    on failure the service is not ready and guesses are the straight line."""
+    """Load the models and pay each family's and each general model's class's first-call costs (matrix
+    exponentials, imports, warm-up) before traffic; on failure the service is not ready and guesses are the
+    straight line."""
     s = svc.settings
     try:
         svc.models = load_models(s.model_dir)
         svc.models_error = None
         for family in FAMILIES:
             make_guess(sample(family, WARMUP_SEED), svc.models)
+        for name in sorted({c["card"]["class"] for c in svc.models.cards if c["role"] == "general"}):
+            make_guess(sample_class(name, WARMUP_SEED), svc.models)
     except Exception as exc:
         log.exception("could not load the guess models from %s", s.model_dir)
         svc.models, svc.models_error = None, f"could not load models from {s.model_dir}: {exc}"

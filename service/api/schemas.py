@@ -170,21 +170,24 @@ class EvaluateRequest(GuessRequest):
 class GuessOut(BaseModel):
     """`planner.Guess` as JSON."""
 
-    source: str = Field(description='"mlp" (the network\'s plan, finished exactly) or "interpolation" (the straight-line '
-                        'fallback): whichever is better by the exact metrics (feasible first; among feasible plans the least '
-                        'fuel, among infeasible ones the least largest relative violation)')
+    source: str = Field(description='"mlp" (a network\'s plan, finished exactly: a family model\'s or a general '
+                        'model\'s) or "interpolation" (the straight-line fallback): whichever is better by the exact '
+                        'metrics (feasible first; among feasible plans the least fuel, among infeasible ones the least '
+                        'largest relative violation)')
     states: list[list[list[float]]]
     controls: list[list[list[float]]]
     metrics: Metrics
     latency_ms: float = Field(description="time to compute the guess (model choice, network, finishing, both plans' "
                               "metrics and their comparison)")
-    family: str | None = Field(None, description="family of the model used (null on fallback)")
+    family: str | None = Field(None, description="family of the model used: a family model's family (di2d-10, ...), a "
+                               "general model's dynamics class (di2d, di3d, cwh); null on fallback")
     model: str | None = Field(None, description="name of the model used (null on fallback)")
     message: str | None = Field(None, description="why the fallback was used, if it was, and what was given instead")
     reason: str = Field("", description='why the fallback was given, in one line; "" for a network\'s guess. No model '
                         'for the scenario ("no model for 12 agents ..."), the scenario outside the model\'s domain '
                         '("starts outside the model\'s domain: x in [5.12, 5.91] beyond [-0.0239, 1.02] (di2d-10-100k)", '
-                        '"u_max 0.2 outside [0.1, 0.1] ..."), or the network\'s plan worse than the straight line '
+                        '"u_max 0.2 outside [0.1, 0.1] ...", "outside the di2d-general model\'s domain: n_agents 60 '
+                        'outside [1, 50]"), or the network\'s plan worse than the straight line '
                         '("the straight line beats the network\'s guess by the exact metrics: ...")')
 
 
