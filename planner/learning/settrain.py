@@ -5,13 +5,16 @@ splits them by seed (`planner.learning.splits.split_of`: train, validation, test
 with Adam: each scenario scores its best candidate plan (winner takes all) plus WTA_SPREAD times the mean over
 candidates, so no candidate is left untrained. The score of a candidate, after the dynamics layer, is the mean
 squared error of its controls w = u / u_max plus POSITION_WEIGHT times that of its positions in units of the
-required separation d: collisions are a matter of a fraction of d. Batches hold scenarios of one horizon (one
-set of dynamics-layer matrices), padded to their largest swarm. The weights with the best validation score are
-kept; the card records the data, the loss curve and the command that re-creates the model.
+required separation d: collisions are a matter of a fraction of d. Each batch is mapped by a random symmetry of
+the dynamics (`symmetries`: axis permutations and reflections), which multiplies the data at no solver cost.
+Batches hold scenarios of one horizon (one set of dynamics-layer matrices), padded to their largest swarm. The
+weights with the best validation score are kept; the card records the data, the loss curve and the command
+that re-creates the model.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import math
@@ -35,7 +38,7 @@ from planner.learning.setmodel import (
     save,
     tokens,
 )
-from planner.learning.splits import TRAIN, VAL, split_of
+from planner.learning.splits import TEST, TRAIN, VAL, split_of
 from planner.scenario import Limits, Scenario
 
 log = logging.getLogger(__name__)
@@ -45,7 +48,8 @@ POSITION_WEIGHT = 1.0
 MAX_TOKENS = 1024  # agents per batch (padded): a few scenarios of 50 agents, many of a few
 KNOTS = {"di2d": 20, "di3d": 20, "cwh": 50}  # the classes' longest horizons: a knot per step at most
 DEFAULTS = {"hidden": 64, "heads": 4, "layers": 3, "candidates": 4, "lr": 1e-3, "epochs": 200, "max_minutes": 30.0,
-            "seed": 0, "threads": 2, "patience": 25}
+            "seed": 0, "threads": 2, "patience": 25,
+            "augment": 1}
 
 
 @dataclass
@@ -189,10 +193,39 @@ class _Layer:
         return self.cache[key]
 
 
-def batch_loss(net, batch: list[Example], layer: _Layer, knots: int) -> tuple:
-    """(training loss, per-scenario best-candidate scores (B,)) of one batch."""
+def symmetries(model: str, dim: int) -> list[np.ndarray]:
+    """The axis maps (dim, dim) that carry a plan of the dynamics to another optimal plan of the mapped scenario:
+    for the double integrator every signed permutation of the axes (the box |u_i| <= u_max and the L1 fuel are
+    invariant under them); for CWH the half-turn about z and the reflection z -> -z (the radial and along-track
+    axes are coupled by the Coriolis terms, which only a simultaneous sign change of both keeps)."""
+    if model == "cwh":
+        return [np.diag([a, a, b]).astype(float) for a in (1, -1) for b in (1, -1)]
+    return [np.eye(dim)[list(p)] * np.array(signs) for p in itertools.permutations(range(dim))
+            for signs in itertools.product((1, -1), repeat=dim)]
+
+
+def transformed(ex: Example, q: np.ndarray) -> Example:
+    """The example of the scenario mapped by the axis map q (dim, dim): every vector block rotated."""
+    d = q.shape[0]
+    n = len(ex.agents)
+    agents = ex.agents.copy()
+    agents[:, : 5 * d] = (agents[:, : 5 * d].reshape(n, 5, d) @ q.T).reshape(n, 5 * d)
+    obstacles = ex.obstacles.copy()
+    obstacles[:, :d] = obstacles[:, :d] @ q.T
+
+    def both(x: np.ndarray) -> np.ndarray:
+        return np.concatenate([x[..., :d] @ q.T, x[..., d:] @ q.T], axis=-1)
+
+    return Example(ex.seed, ex.key, agents, obstacles, both(ex.x0), both(ex.xt), ex.w @ q.T, ex.pos @ q.T, ex.scale,
+                   ex.r_over_d)
+
+
+def batch_loss(net, batch: list[Example], layer: _Layer, knots: int, q: np.ndarray | None = None) -> tuple:
+    """(training loss, per-scenario best-candidate scores (B,)) of one batch, mapped by the axis map q if given."""
     import torch
 
+    if q is not None:
+        batch = [transformed(ex, q) for ex in batch]
     _, dim, _, t = batch[0].key
     nx, nu = 2 * dim, dim
     n = max(len(e.agents) for e in batch)
@@ -238,6 +271,7 @@ def fit(examples: dict[str, list[Example]], options: dict) -> tuple[object, dict
     opt = torch.optim.Adam(net.parameters(), lr=options["lr"])
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=options["epochs"])
     layer = _Layer()
+    maps = symmetries(first.key[0], dim)
     hist = {"train": [], "val": [], "best_val": math.inf, "best_epoch": -1, "epochs": 0, "stopped": "epochs"}
     best_state = None
     started = time.perf_counter()
@@ -245,12 +279,13 @@ def fit(examples: dict[str, list[Example]], options: dict) -> tuple[object, dict
         net.train()
         total, count = 0.0, 0
         for batch in _batches(examples[TRAIN], rng):
-            loss, _ = batch_loss(net, batch, layer, options["knots"])
+            q = maps[rng.integers(len(maps))] if options["augment"] else None
+            loss, _ = batch_loss(net, batch, layer, options["knots"], q)
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
             opt.step()
-            total += float(loss) * len(batch)
+            total += float(loss.detach()) * len(batch)
             count += len(batch)
         sched.step()
         val = evaluate_loss(net, examples[VAL], layer, options["knots"])
@@ -268,6 +303,8 @@ def fit(examples: dict[str, list[Example]], options: dict) -> tuple[object, dict
             hist["stopped"] = "max_minutes"
             break
     hist["train_s"] = time.perf_counter() - started
+    if best_state is None:
+        raise RuntimeError(f"no finite validation loss in {hist['epochs']} epochs: the training diverged")
     net.load_state_dict(best_state)
     return net, hist
 
@@ -284,13 +321,30 @@ def evaluate_loss(net, examples: list[Example], layer: _Layer, knots: int) -> fl
     return float(np.concatenate(scores).mean()) if scores else math.nan
 
 
+def check_options(opts: dict) -> None:
+    """ValueError naming the first option out of range: counts at least 1, hidden a multiple of heads."""
+    for key in ("epochs", "hidden", "heads", "layers", "candidates", "knots", "threads", "patience"):
+        if not int(opts[key]) >= 1:
+            raise ValueError(f"{key}: expected at least 1, got {opts[key]}")
+    if opts["hidden"] % opts["heads"]:
+        raise ValueError(f"hidden: expected a multiple of heads ({opts['heads']}), got {opts['hidden']}")
+    for key in ("lr", "max_minutes"):
+        if not opts[key] > 0:  # also refuses nan
+            raise ValueError(f"{key}: expected > 0, got {opts[key]}")
+
+
 def train(name: str, data_dir: str | Path, out_dir: str | Path, options: dict | None = None,
           command: str = "") -> dict:
     """Train the general model of class `name` on data_dir's records; writes out_dir; returns the card."""
     from planner.learning.datagen import git_commit
+    from planner.learning.extras import require_train_extra
     from planner.learning.setdomain import class_domain
 
+    require_train_extra("train-general")
+    if name not in KNOTS:
+        raise ValueError(f"class: unknown {name!r}; choose one of {', '.join(KNOTS)}")
     opts = {**DEFAULTS, "knots": KNOTS[name], **(options or {})}
+    check_options(opts)
     by_split: dict[str, list[Example]] = defaultdict(list)
     statuses: dict[str, int] = defaultdict(int)
     seen = 0
@@ -298,7 +352,7 @@ def train(name: str, data_dir: str | Path, out_dir: str | Path, options: dict | 
         seen += 1
         statuses[str(rec["status"])] += 1
         if bool(rec["feasible"]):
-            by_split[split_of(int(rec["seed"]))].append(example(rec))
+            by_split[int(split_of(int(rec["seed"])))].append(example(rec))
     if len(by_split[TRAIN]) < 10 or not by_split[VAL]:
         raise ValueError(f"{data_dir}: {len(by_split[TRAIN])} training and {len(by_split[VAL])} validation "
                          f"records of class {name}: too few to train")
@@ -320,7 +374,7 @@ def train(name: str, data_dir: str | Path, out_dir: str | Path, options: dict | 
                      "loss_curve": {"train": [round(v, 6) for v in hist["train"]],
                                     "val": [round(v, 6) for v in hist["val"]]}},
         "data": {"dir": str(data_dir), "records": seen, "statuses": dict(statuses),
-                 "feasible_used": {k: len(v) for k, v in by_split.items()},
+                 "feasible_used": {"train": len(by_split[TRAIN]), "val": len(by_split[VAL]), "test": len(by_split[TEST])},
                  "split": "by hash of the seed (planner.learning.splits.split_of)",
                  "distribution": f"planner.learning.distribution.sample_class({name!r}, seed)"},
         "domain": class_domain(name),
@@ -342,7 +396,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("name", metavar="CLASS", choices=list(CLASSES))
     ap.add_argument("--data", required=True, help="records of `planner datagen-class`")
     ap.add_argument("--out", required=True, help="model directory to write")
-    for key in ("epochs", "max_minutes", "threads", "hidden", "layers", "candidates", "seed", "patience"):
+    for key in ("epochs", "max_minutes", "threads", "hidden", "layers", "candidates", "seed", "patience", "augment"):
         ap.add_argument(f"--{key.replace('_', '-')}", type=type(DEFAULTS[key]), default=DEFAULTS[key])
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
