@@ -1,4 +1,5 @@
-"""Command line: `planner sample|solve|batch|evaluate|plot|demo|serve|submit|datagen|train|sweep|report`.
+"""Command line: `planner sample|solve|batch|evaluate|plot|demo|serve|submit|datagen|train|sweep|report|datagen-class|
+train-general`.
 
 Conventions: `-` means stdin/stdout; bad input prints one line `error: ...` and exits with status 2.
 """
@@ -273,14 +274,34 @@ def cmd_batch(args: argparse.Namespace) -> None:
         raise SystemExit(1)
 
 
+def _one_line_error(self: argparse.ArgumentParser, message: str):
+    """argparse's error without its usage block: one line, as the CLI's own errors (`--help` shows the usage)."""
+    self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def _delegate(module: str, function: str = "main"):
-    """Subcommands of the learning pipeline parse their own arguments (see `planner COMMAND --help`)."""
+    """Subcommands of the learning pipeline parse their own arguments (see `planner COMMAND --help`); their
+    argument errors, unreachable schedulers, unwritable paths and missing extras are one line each."""
 
     def run(args: argparse.Namespace) -> None:
         import importlib
 
         rest = args.rest[1:] if args.rest[:1] == ["--"] else args.rest
-        code = getattr(importlib.import_module(module), function)(rest)
+        usage_error, argparse.ArgumentParser.error = argparse.ArgumentParser.error, _one_line_error
+        try:
+            code = getattr(importlib.import_module(module), function)(rest)
+        except ImportError as exc:
+            raise CliError(f"planner {args.command} needs {exc.name or exc}: install its extra (pip install "
+                           "'swarm-planner[train,batch]')") from None
+        except OSError as exc:
+            raise CliError(f"{exc.filename}: {exc.strerror}" if exc.filename else str(exc)) from None
+        except Exception as exc:
+            cluster = sys.modules.get("planner.batch.cluster")  # only a command that imported it can raise its error
+            if cluster is None or not isinstance(exc, cluster.ClusterUnavailable):
+                raise
+            raise CliError(str(exc)) from None
+        finally:
+            argparse.ArgumentParser.error = usage_error
         if code:
             raise SystemExit(code)
 
@@ -356,31 +377,27 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-o", "--output", default="-", help="the plan document (as `planner solve` writes)")
     s.set_defaults(func=cmd_submit)
 
-    for name, text in (
-        ("datagen", "generate training data with the refiner"),
-        ("train", "train the MLP of a family"),
-        ("sweep", "depth/width sweep (paper Fig. 2)"),
-        ("report", "regenerate reports/paper.md"),
-    ):
-        module, function = _DELEGATED[name]
+    for name, (module, function, text) in _DELEGATED.items():
         s = sub.add_parser(name, help=text, add_help=False)
         s.add_argument("rest", nargs=argparse.REMAINDER)
         s.set_defaults(func=_delegate(module, function))
     return p
 
 
-_DELEGATED = {
-    "datagen": ("planner.learning.datagen", "main"),
-    "train": ("planner.learning.train", "main"),
-    "sweep": ("planner.learning.train", "sweep_main"),
-    "report": ("planner.learning.report", "main"),
+_DELEGATED = {  # command: (module, function, help)
+    "datagen": ("planner.learning.datagen", "main", "generate training data with the refiner"),
+    "train": ("planner.learning.train", "main", "train the MLP of a family"),
+    "sweep": ("planner.learning.train", "sweep_main", "depth/width sweep (paper Fig. 2)"),
+    "report": ("planner.learning.report", "main", "regenerate reports/paper.md"),
+    "datagen-class": ("planner.learning.class_data", "main",
+                      "training data of a general model: a dynamics class's scenarios, solved on Dask"),
+    "train-general": ("planner.learning.settrain", "main", "train the general (set) model of a dynamics class"),
 }
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] in _DELEGATED:  # these parse their own arguments, --help included
-        module, function = _DELEGATED[argv[0]]
         argv = [argv[0], "--", *argv[1:]]
     args = build_parser().parse_args(argv)
     try:
