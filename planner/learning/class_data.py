@@ -108,8 +108,21 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError:
         print(f"planner datagen-class: --seeds: expected A:B with 0 <= A < B, got {args.seeds!r}", file=sys.stderr)
         return 2
-    done = generate(args.name, range(first, last), args.out, address=args.address, workers=args.workers,
-                    progress=not args.no_progress)
+    if args.workers is not None and args.workers < 1:
+        print(f"planner datagen-class: --workers: expected at least 1, got {args.workers}", file=sys.stderr)
+        return 2
+    try:
+        from planner.batch.cluster import ClusterUnavailable
+    except ImportError as exc:  # distributed, from the batch extra
+        print(f"planner datagen-class needs the batch extra (pip install 'swarm-planner[batch]'): {exc}",
+              file=sys.stderr)
+        return 2
+    try:
+        done = generate(args.name, range(first, last), args.out, address=args.address, workers=args.workers,
+                        progress=not args.no_progress)
+    except ClusterUnavailable as exc:
+        print(f"planner datagen-class: {exc}", file=sys.stderr)
+        return 2
     print(json.dumps({"done": len(done.done), "skipped": len(done.skipped), "failed": len(done.failed),
                       "wall_s": round(done.wall_s, 1), **summary(args.out, args.name)}, indent=2))
     return 0 if not done.failed else 1

@@ -27,7 +27,8 @@ CWH (`cwh`), the paper's PRO-to-PRO transfer over one orbit, generalized:
     deputies      1..20, log-uniform
     horizon       50..100 steps over one orbit (dt = 2 pi / (n T)), uniform
     orbits        PROs (`planner.families.pro_state`) with semi-major axes in [a, 3 a] and random phases, starts
-                  and goals pairwise clear; a = s 25 m sqrt(N / 10) with s log-uniform in CWH_SPREAD (pro-10: 1)
+                  and goals pairwise clear; a = s 25 m sqrt(max(N, 10) / 10) with s log-uniform in CWH_SPREAD
+                  (pro-1 and pro-10: 1)
     u_max         0.01 m/s^2 times a factor log-uniform in CWH_THRUST (pro-10: 1)
     sizes         agent_radius = clearance = 5 m (d = 15 m), the paper's
     no obstacles
@@ -68,6 +69,7 @@ CWH_AGENTS = (1, 20)
 CWH_HORIZON = (50, 100)
 CWH_SPREAD = (0.8, 1.25)
 CWH_THRUST = (0.7, 1.5)
+CWH_DENSE_FROM = 10  # fewer deputies keep pro-10's orbit sizes (pro-1's too), more spread out at its density
 
 
 def _log_uniform(rng: np.random.Generator, low: float, high: float) -> float:
@@ -153,7 +155,7 @@ def cwh(rng: np.random.Generator) -> Scenario:
     """One scenario of the `cwh` class."""
     n_agents = _agent_count(rng, *CWH_AGENTS)
     horizon = int(rng.integers(CWH_HORIZON[0], CWH_HORIZON[1] + 1))
-    low = PRO_AXES[0] * _log_uniform(rng, *CWH_SPREAD) * math.sqrt(max(n_agents, 1) / 10)
+    low = PRO_AXES[0] * _log_uniform(rng, *CWH_SPREAD) * math.sqrt(max(n_agents, CWH_DENSE_FROM) / 10)
     high = low * PRO_AXES[1] / PRO_AXES[0]
     mean_motion = DEFAULT_MEAN_MOTION
 

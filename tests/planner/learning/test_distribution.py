@@ -124,8 +124,9 @@ def test_cwh_draws_are_pro_to_pro_transfers_over_one_orbit_within_the_documented
         axes = np.hypot(2 * ends[:, 0], ends[:, 1])
         phases = np.arctan2(2 * ends[:, 0], ends[:, 1])
         np.testing.assert_allclose(ends, pro_state(axes, phases, n_mean), atol=1e-9 * axes.max())
-        low = PRO_AXES[0] * dist.CWH_SPREAD[0] * math.sqrt(n / 10)
-        high = PRO_AXES[1] * dist.CWH_SPREAD[1] * math.sqrt(n / 10)
+        size = math.sqrt(max(n, dist.CWH_DENSE_FROM) / 10)  # fewer deputies keep pro-10's (and pro-1's) orbits
+        low = PRO_AXES[0] * dist.CWH_SPREAD[0] * size
+        high = PRO_AXES[1] * dist.CWH_SPREAD[1] * size
         assert _within(axes.min(), low, high) and _within(axes.max(), low, high)
         assert axes.max() / axes.min() <= PRO_AXES[1] / PRO_AXES[0] * (1 + REL)  # one draw's axes: [a, 3a]
         seen.add(n)
@@ -202,7 +203,7 @@ def distribution_table() -> str:
          "log-uniform (double integrator)"),
         ("translation (d per axis)", f"+-{_g(dist.OFFSET)}", f"+-{_g(dist.OFFSET)}", "-", "uniform"),
         ("PRO semi-major axes", "-", "-",
-         f"[a, {_g(PRO_AXES[1] / PRO_AXES[0])} a], a = s {_g(PRO_AXES[0])} m sqrt(N / 10), "
+         f"[a, {_g(PRO_AXES[1] / PRO_AXES[0])} a], a = s {_g(PRO_AXES[0])} m sqrt(max(N, {dist.CWH_DENSE_FROM}) / 10), "
          f"s in {_range(dist.CWH_SPREAD)}", "s log-uniform; axes and phases uniform"),
         ("u_max (CWH)", "-", "-", f"{_g(PRO_U_MAX)} m/s^2 times {_range(dist.CWH_THRUST)}", "log-uniform"),
     ]
