@@ -1,8 +1,11 @@
-"""Shared fixtures: small hand-made scenarios with known answers and sampled scenarios of every family."""
+"""Shared fixtures: small hand-made scenarios with known answers, sampled scenarios of every family, and the
+shipped models (the family models alone; the general model of a class, where one is shipped)."""
+
+from pathlib import Path
 
 import pytest
 
-from planner import FAMILIES, Scenario, load_scenario, sample
+from planner import FAMILIES, Scenario, guesses, load_scenario, sample
 from planner.scenario import DEFAULT_MEAN_MOTION
 from tests.cases import at_rest
 
@@ -54,3 +57,31 @@ def seed(request) -> int:
 def sampled(family: str, seed: int) -> Scenario:
     """The scenario of `family` drawn with `seed` (every family and seed combination)."""
     return sample(family, seed)
+
+
+@pytest.fixture(scope="session")
+def family_model_dir(tmp_path_factory) -> Path:
+    """A model directory holding links to the shipped family models only: tests of the family models' own
+    signature and domain matching run on it, since a general model serves what no family model does."""
+    from planner.learning.model import CARD
+    from planner.learning.setmodel import is_set_model
+
+    root = tmp_path_factory.mktemp("family-models")
+    for card in sorted(Path(guesses.DEFAULT_MODEL_DIR).glob(f"*/{CARD}")):
+        if not is_set_model(card.parent):
+            (root / card.parent.name).symlink_to(card.parent, target_is_directory=True)
+    return root
+
+
+@pytest.fixture
+def shipped_general():
+    """shipped_general(name): the shipped general model of class name (di2d, di3d, cwh); the test is skipped
+    where none is shipped yet."""
+
+    def get(name: str):
+        for m in guesses.load_models():
+            if guesses.is_general(m) and m.model_class == name and m.card.get("role") == "general":
+                return m
+        pytest.skip(f"no general {name} model is shipped in {guesses.DEFAULT_MODEL_DIR} yet")
+
+    return get

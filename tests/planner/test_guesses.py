@@ -9,9 +9,11 @@ import pytest
 
 from planner import Guess, evaluate, guess, load_scenario, sample
 from planner.guesses import (
+    candidate_order,
     controls_from_states,
     find_model,
     interpolation,
+    is_general,
     load_models,
     min_energy,
     model_infos,
@@ -19,7 +21,9 @@ from planner.guesses import (
     rank,
     single_thread,
 )
+from planner.learning.distribution import sample_class
 from planner.learning.features import features
+from planner.learning.setdomain import class_violation
 from planner.refiner.finish import finish
 from tests.cases import exact_rollout, lstsq_controls
 
@@ -89,16 +93,41 @@ def test_guess_metrics_are_the_metrics_of_its_plan(learned):
     assert set(g.to_dict()) == {"source", "family", "model", "latency_ms", "metrics", "message", "reason"}
 
 
+def _finished_candidates(s, m):
+    """A general model's candidate plans for s, each finished exactly (x(T) pinned to the goal), in the model's
+    order, and the index of the first by `candidate_order`."""
+    states, controls = m.candidates(s)
+    plans = []
+    for c in controls:
+        plan_states, plan_controls = finish(s, c)
+        plan_states[:, -1] = s.goals
+        plans.append((plan_states, plan_controls))
+    return plans, candidate_order(s, states, controls)[0]
+
+
 def test_every_shipped_model_gives_its_finished_plan_or_the_better_line_when_named():
+    # a family model on its family's sampler, a general model on its class's training distribution
     infos = model_infos()
     assert {i.role for i in infos} >= {"default", "baseline"}
+    loaded = {m.name: m for m in load_models()}
     for info in infos:
-        s = sample(info.family, 2)
+        m = loaded[info.name]
+        s = sample_class(info.card["class"], 2) if is_general(m) else sample(info.family, 2)
         g = guess(s, model=info.name)
-        states, controls = _finished_network_plan(s, info.name)
+        if is_general(m):
+            assert class_violation(m.domain, s) is None, info.name
+            plans, first = _finished_candidates(s, m)
+            network = network_guess(s, model=info.name)
+            assert any(np.array_equal(network.states, p[0]) and np.array_equal(network.controls, p[1])
+                       for p in plans), info.name
+            assert rank(network.metrics) <= rank(evaluate(s, *plans[first])), info.name
+            states, controls = network.states, network.controls
+        else:
+            states, controls = _finished_network_plan(s, info.name)
         if g.source == "mlp":
             assert (g.family, g.model) == (info.family, info.name)
             np.testing.assert_array_equal(g.states, states)
+            np.testing.assert_array_equal(g.controls, controls)
             assert g.metrics.relative_violations.dynamics < 1e-11
         else:
             _assert_is_interpolation(s, g)
@@ -111,7 +140,13 @@ def test_model_infos_list_one_default_model_per_shipped_family():
     defaults = {i.family: i.name for i in infos if i.role == "default"}
     assert defaults == DEFAULT_MODELS
     for info in infos:
-        assert info.signature == info.card["signature"] and info.family == info.card["family"]
+        assert info.family == info.card["family"]
+        if info.role == "general":  # its signature: its class and the ranges of its domain
+            dom = info.card["domain"]
+            assert info.family == info.card["class"] and info.signature["class"] == info.card["class"]
+            assert all(info.signature[k] == dom[k] for k in ("dynamics", "dim", "n_agents", "horizon", "n_obstacles"))
+        else:
+            assert info.signature == info.card["signature"]
     assert {i.name for i in infos} == {m.name for m in load_models()}
 
 
@@ -121,7 +156,8 @@ def test_load_models_puts_each_familys_default_first_and_caches():
     first = {}
     for m in models:
         first.setdefault(m.family, m)
-    assert {f: m.card.get("role") for f, m in first.items()} == dict.fromkeys(DEFAULT_MODELS, "default")
+    general = {m.family: "general" for m in models if is_general(m)}  # one per class
+    assert {f: m.card.get("role") for f, m in first.items()} == {**dict.fromkeys(DEFAULT_MODELS, "default"), **general}
     assert [m.name for m in load_models(reload=True)] == [m.name for m in models]
 
 
@@ -140,29 +176,63 @@ def _assert_is_interpolation(s, g):
     assert g.metrics == evaluate(s, states, controls)
 
 
-def test_a_scenario_no_model_covers_falls_back_to_the_straight_line(single_di, di3d, single_cwh):
+def _assert_general_answer(s, g, m):
+    """g, the guess for s from the shipped models, is general model m's: inside m's domain (by its card) m's
+    finished plan where it is at least as good as the straight line by `rank`, else the line saying so; outside,
+    the line with m's domain violation as the reason."""
+    why = class_violation(m.domain, s)
+    if why is not None:
+        _assert_is_interpolation(s, g)
+        assert g.reason == f"outside the {m.name} model's domain: {why}"
+        return
+    net = network_guess(s)
+    assert (net.source, net.family, net.model) == ("mlp", m.model_class, m.name)
+    if rank(net.metrics) <= rank(evaluate(s, *interpolation(s))):
+        assert (g.source, g.family, g.model, g.reason) == ("mlp", m.model_class, m.name, "")
+        np.testing.assert_array_equal(g.states, net.states)
+        np.testing.assert_array_equal(g.controls, net.controls)
+    else:
+        _assert_is_interpolation(s, g)
+        assert g.reason.startswith("the straight line beats the network's guess by the exact metrics: ")
+        assert g.reason.endswith(f" ({m.name})")
+
+
+def test_a_scenario_no_family_model_covers_falls_back_to_the_straight_line(single_di, di3d, single_cwh,
+                                                                         family_model_dir):
     for s in (single_di, di3d, single_cwh):
-        g = guess(s)
+        g = guess(s, family_model_dir)
         _assert_is_interpolation(s, g)
         assert g.reason.startswith("no model for ") and "no model covers this scenario" in g.message
 
 
-def test_a_family_scenario_on_another_grid_is_not_covered():
-    s = sample("di2d-10", 0).model_copy(update={"horizon": 12})
-    g = guess(s)
+@pytest.mark.parametrize("scenario, name", [("single_di", "di2d"), ("di3d", "di3d"), ("single_cwh", "cwh")])
+def test_a_scenario_no_family_model_covers_gets_its_classs_general_model(request, shipped_general, scenario, name):
+    m = shipped_general(name)
+    s = request.getfixturevalue(scenario)
+    _assert_general_answer(s, guess(s), m)
+
+
+def _another_grid():
+    return sample("di2d-10", 0).model_copy(update={"horizon": 12})
+
+
+def test_a_family_scenario_on_another_grid_is_not_covered_by_a_family_model(family_model_dir):
+    s = _another_grid()
+    g = guess(s, family_model_dir)
     _assert_is_interpolation(s, g)
     assert g.reason == "no model for horizon 12 (2-D double integrator models for 10 agents: horizon 10)"
 
 
-def _swarm(n):
-    """n agents in a row, each moving 1 up, rest to rest."""
-    return load_scenario({"agents": [{"start": [0.3 * i, 0, 0, 0], "goal": [0.3 * i, 1, 0, 0]} for i in range(n)]})
+def _swarm(n, u_max=0.1):
+    """n agents in a row, each moving 1 up, rest to rest (T = 10, dt = 1)."""
+    return load_scenario({"u_max": u_max,
+                          "agents": [{"start": [0.3 * i, 0, 0, 0], "goal": [0.3 * i, 1, 0, 0]} for i in range(n)]})
 
 
 @pytest.mark.parametrize("n", [8, 12])
-def test_a_swarm_of_a_size_no_model_takes_gets_the_line_and_says_so(n):
+def test_a_swarm_of_a_size_no_family_model_takes_gets_the_line_and_says_so(n, family_model_dir):
     s = _swarm(n)
-    g = guess(s)
+    g = guess(s, family_model_dir)
     _assert_is_interpolation(s, g)
     assert g.reason == f"no model for {n} agents (2-D double integrator models: 1 agent or 10 agents)"
 
@@ -180,20 +250,50 @@ def _moved(s, shift=0.0, scale=1.0):
 
 
 @pytest.mark.parametrize("shift, scale", [(5.0, 1.0), (0.0, 2.0)])
-def test_di2d_10_translated_or_scaled_leaves_the_domain_and_gets_the_line(shift, scale):
+def test_di2d_10_translated_or_scaled_leaves_the_family_models_domain_and_gets_the_line(shift, scale,
+                                                                                      family_model_dir):
     s = _moved(sample("di2d-10", 0), shift, scale)
-    g = guess(s)
+    g = guess(s, family_model_dir)
     _assert_is_interpolation(s, g)
     starts = s.starts[:, 0]
     want = f"starts outside the model's domain: x in [{starts.min():.3g}, {starts.max():.3g}] beyond ["
     assert g.reason.startswith(want) and g.reason.endswith("] (di2d-10-100k)")
 
 
-def test_another_u_max_leaves_the_domain():
-    s = sample("di2d-10", 1).model_copy(update={"u_max": 0.2})
-    g = guess(s)
+def _another_u_max():
+    return sample("di2d-10", 1).model_copy(update={"u_max": 0.2})
+
+
+def test_another_u_max_leaves_the_family_models_domain(family_model_dir):
+    s = _another_u_max()
+    g = guess(s, family_model_dir)
     _assert_is_interpolation(s, g)
     assert g.reason == "u_max 0.2 outside [0.1, 0.1] (di2d-10-100k)"
+
+
+def _scaled(s, k):
+    """s with every length scaled by k: positions, velocities, radii, clearance and u_max."""
+    doc = _moved(s, 0.0, k).model_dump(mode="json")
+    return load_scenario({**doc, **{key: doc[key] * k for key in ("u_max", "agent_radius", "clearance")}})
+
+
+GENERAL_DI2D = {  # scenarios no family model serves, inside the di2d general model's domain (dimensionless: any
+    # place and any length unit is inside)
+    "another-grid": _another_grid,
+    "8-agents": lambda: _swarm(8, u_max=0.2),
+    "12-agents": lambda: _swarm(12, u_max=0.2),  # u_max 0.2: the default 0.1 is short of the reach range at 12
+    "translated": lambda: _moved(sample("di2d-10", 0), 5.0),
+    "scaled": lambda: _scaled(sample("di2d-10", 0), 2.0),
+    "another-u_max": _another_u_max,
+}
+
+
+@pytest.mark.parametrize("case", GENERAL_DI2D)
+def test_a_scenario_no_family_model_serves_inside_the_di2d_domain_gets_the_di2d_general_model(case, shipped_general):
+    m = shipped_general("di2d")
+    s = GENERAL_DI2D[case]()
+    assert class_violation(m.domain, s) is None
+    _assert_general_answer(s, guess(s), m)
 
 
 def test_an_in_domain_di2d_10_scenario_gets_the_networks_guess():
