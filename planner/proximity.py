@@ -12,8 +12,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 # Up to this many (pair, step) distances are computed all at once; beyond, a k-d tree per step. The dense pass
-# is faster for small swarms and bounded in memory (a few tens of MB) at this size.
-DENSE_PAIR_STEPS = 500_000
+# is faster below about this size, the trees above it (a guess's metrics for 200 agents, for one).
+DENSE_PAIR_STEPS = 25_000
 
 
 def _dense(n: int, steps: int) -> bool:
