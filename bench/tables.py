@@ -211,15 +211,19 @@ def table_headline() -> str:
         osqp = (fam or {}).get("baselines", {}).get("OSQP")
         row = [name, _ok(fam) if fam else "–", f"{_ms(fam['ours']['wall_s']['median'])} ms" if fam else "–",
                f"{osqp['speedup_median']:.1f}x" if osqp else "–"]
-        if name in paper["families"]:
-            cold, warm, _ = _hybrid(paper["families"][name])
-            row += [f"{warm['time_median_s'] / cold['time_median_s']:.2f}x", f"{warm['fuel_mean'] / cold['fuel_mean']:.3f}x"]
-        else:
-            row += ["–", "–"]
+        hybrid = paper["families"].get(name, {}).get("hybrid", {})
+        for start in ("warm", "general"):  # the family model's guess, the general model's
+            if start in hybrid:
+                cold, warm = hybrid["cold"], hybrid[start]
+                row += [f"{warm['time_median_s'] / cold['time_median_s']:.2f}x",
+                        f"{warm['fuel_mean'] / cold['fuel_mean']:.3f}x"]
+            else:
+                row += ["–", "–"]
         row.append(_g(throughput[name]["plans_per_s"]) if name in throughput else "–")
         rows.append(row)
     header = ["family", "converged and feasible", "refine, median (cold)", "speed-up vs cvxpy+OSQP",
-              "refine from network guess: time vs cold", "fuel vs cold", "service plans/s"]
+              "from family model's guess: time vs cold", "fuel vs cold", "from general model's guess: time vs cold",
+              "fuel vs cold", "service plans/s"]
     note = "–: not in the results files.\n\n" \
         if any("–" in row for row in rows) else ""
     sources = [_source(p, d) for p, d in _solver_docs()]

@@ -2,7 +2,8 @@
 committed test splits.
 
 Everything is measured at build time: network accuracy, fuel and violations on the committed test splits;
-inference time (one sample, and a batch of 2000); cold-start and warm-start refinement. Dataset statistics
+inference time (one sample, and a batch of 2000); cold-start and warm-start refinement; each family's general
+model (of its dynamics class: di2d or cwh) on the same split and the same cold runs, when shipped. Dataset statistics
 come from the model cards (the full datasets are regenerated, not committed). Measurements are in
 `report_measure`, figures in `report_figures`; this module writes the sections.
 """
@@ -17,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from planner.guesses import DEFAULT_MODEL_DIR
+from planner.guesses import DEFAULT_MODEL_DIR, scenario_class
 from planner.learning.datagen import git_commit, refiner_hash
 from planner.learning.features import signature
 from planner.learning.report_figures import fig_fuel_sizes, fig_paths_2d, fig_paths_3d, fig_sweep
-from planner.learning.report_measure import baseline_eval, gt_hashes, hybrid_eval, network_eval
+from planner.learning.report_measure import baseline_eval, general_eval, general_of, gt_hashes, hybrid_eval, network_eval
 from planner.learning.splits import load_test_split, split_scenarios
 from planner.learning.train import SWEEP_PATH
 from planner.sysinfo import cpu_model, load_average
@@ -92,6 +93,7 @@ class Doc:
     """The report under construction: markdown lines, the numbers for paper.json, figures folder."""
 
     fig_dir: Path
+    model_dir: Path
     models: list
     numbers: dict
     lines: list[str] = field(default_factory=list)
@@ -128,7 +130,13 @@ def _header(doc: Doc) -> None:
       "**ours**: same MLP trunk, output = control change through a fixed linear dynamics layer "
       "(u = u_me + P delta, states = rollout(u); u_me the minimum-energy transfer, P the projection that keeps x(T)), "
       "loss = MSE on standardized states + MSE on standardized controls (pro-1, pro-10: + mean |u| / mean |u_gt|, "
-      "`--fuel-weight 1`). pro-10: see its section.\n")
+      "`--fuel-weight 1`). pro-10: see its section.")
+    w("- **General model** (`planner.learning.setmodel`, role `general`): one set transformer per dynamics class "
+      "for any agent count, horizon and obstacle count within its card's domain, trained on its class's "
+      "distribution (`planner.learning.distribution`), not on the family's data. Its plan is "
+      "`network_guess(scenario, model=NAME)`: the best of its candidates, finished exactly (controls within u_max, "
+      "x(T) on the goal, exact rollout); its statistics cover the test instances its domain holds. Its *1 sample* "
+      "time is that whole call (model choice, candidates, finishing, exact metrics), not the forward pass alone.\n")
 
 
 def _data_section(doc: Doc) -> None:
@@ -193,21 +201,57 @@ def _network_table(doc: Doc, fam: str, fam_models: list, split: dict, scen: list
                                               m.card["data"]["dataset_size"]))
     for m in order:
         ev = network_eval(m, split, scen)
-        err, size = ev["err"], m.card["data"]["dataset_size"]
-        w(f"| {_model_label(m)} | {size} | {_pm(err['pos'])} | {_pm(err['vel'])} | "
-          f"{_pm(err['state'])} | {_pm(ev['fuel'])} | {_fmt(ev['fuel'].mean() / gt_mean)} | "
-          f"{_fmt(ev['p'], 2)} | {ev['feasible'] * 100:.0f} % | {', '.join(_fmt(v, 2) for v in ev['viol_median'])} | "
-          f"{ev['t_one_s'] * 1e3:.3f} ms | {ev['t_batch_s'] * 1e3:.1f} ms |")
-        fnum["models"][m.name] = {
-            "role": m.card["role"], "size": size,
-            "rmse_pos": float(err["pos"].mean()), "rmse_vel": float(err["vel"].mean()),
+        size = m.card["data"]["dataset_size"]
+        w(f"| {_model_label(m)} | {size} | {_cells(ev, gt_mean)} | {ev['t_one_s'] * 1e3:.3f} ms | "
+          f"{ev['t_batch_s'] * 1e3:.1f} ms |")
+        fnum["models"][m.name] = {"role": m.card["role"], "size": size, **_numbers(ev, gt_mean),
+                                  "t_batch_ms": ev["t_batch_s"] * 1e3}
+        doc.ex_preds[(fam, m.name)] = ev["pred"]
+    _general_row(doc, fam, split, scen, fnum)
+    w("")
+
+
+def _cells(ev: dict, gt_mean: float) -> str:
+    """A network row's cells from pos RMSE to the median violations."""
+    err = ev["err"]
+    return (f"{_pm(err['pos'])} | {_pm(err['vel'])} | {_pm(err['state'])} | {_pm(ev['fuel'])} | "
+            f"{_fmt(ev['fuel'].mean() / gt_mean)} | {_fmt(ev['p'], 2)} | {ev['feasible'] * 100:.0f} % | "
+            f"{', '.join(_fmt(v, 2) for v in ev['viol_median'])}")
+
+
+def _numbers(ev: dict, gt_mean: float) -> dict:
+    """A network row's numbers for paper.json."""
+    err = ev["err"]
+    return {"rmse_pos": float(err["pos"].mean()), "rmse_vel": float(err["vel"].mean()),
             "rmse_state": float(err["state"].mean()), "rmse_state_std": float(err["state"].std()),
             "fuel_mean": float(ev["fuel"].mean()), "fuel_std": float(ev["fuel"].std()),
-            "fuel_ratio": float(ev["fuel"].mean() / gt_mean), "p": ev["p"],
-            "feasible": ev["feasible"], "t_one_ms": ev["t_one_s"] * 1e3, "t_batch_ms": ev["t_batch_s"] * 1e3,
-        }
+            "fuel_ratio": float(ev["fuel"].mean() / gt_mean), "p": ev["p"], "feasible": ev["feasible"],
+            "t_one_ms": ev["t_one_s"] * 1e3}
+
+
+def _general_row(doc: Doc, fam: str, split: dict, scen: list, fnum: dict) -> None:
+    """The general model's row of a family's network table (the table is open), or a line saying there is none."""
+    w = doc.w
+    m = general_of(doc.models, scen[0])
+    if m is None:
+        w(f"\n(No general model of class {scenario_class(scen[0])} under the model folder: no row for it.)")
+        return
+    ev = general_eval(m, doc.model_dir, split, scen)
+    served, k = int(ev["served"].sum()), len(scen)
+    size = m.card.get("data", {}).get("feasible_used", {}).get("train")  # training scenarios of its class
+    rec = fnum["models"][m.name] = {"role": "general", "class": m.model_class, "size": size, "served": served,
+                                     "n": k, "outside_reasons": ev["reasons"]}
+    if served:
+        gt_mean, scope = float(ev["gt_fuel"].mean()), "" if served == k else f", {served} of {k} in its domain"
+        w(f"| {m.name} (general, class {m.model_class}{scope}) | {'–' if size is None else f'{size} (class)'} | "
+          f"{_cells(ev, gt_mean)} | {ev['t_one_s'] * 1e3:.3f} ms (whole call) | – |")
+        rec |= {**_numbers(ev, gt_mean), "t_batch_ms": None}
+    if ev["served"][0]:
         doc.ex_preds[(fam, m.name)] = ev["pred"]
-    w("")
+    if served < k:
+        w(f"\n({k - served} of the {k} instances are outside the {m.name} model's domain"
+          f"{' and left out of its row' if served else ', so it has no row'}: "
+          f"{'; '.join(r.split(': ', 1)[-1] for r in ev['reasons'][:2])}{'; ...' * (len(ev['reasons']) > 2)}.)")
 
 
 def _hybrid_rows(doc: Doc, hy: dict, k: int, gh: list[str], recorded: bool) -> None:
@@ -218,35 +262,48 @@ def _hybrid_rows(doc: Doc, hy: dict, k: int, gh: list[str], recorded: bool) -> N
           "this machine's load at datagen time; not re-solved here because each cold solve takes minutes.)\n")
     w("| start | median SCP iterations | median refine time | mean fuel | feasible | statuses |")
     w("|---|---|---|---|---|---|")
-    table = [("cold start", c), ("network guess", h)]
+    table = [("cold start", c), (f"family model's guess (`{hy['model']}`)", h)]
+    if "general" in hy:
+        table.append((f"general model's guess (`{hy['general']['model']}`)", hy["general"]))
     if "oracle" in hy:
         table.append(("ground-truth optimum (oracle start)", hy["oracle"]))
     for key, r in table:
         w(f"| {key} | {r['iters_median']:.0f} | {_fmt(r['time_median_s'] * 1e3)} ms | {_fmt(r['fuel_mean'], 5)} | "
           f"{r['feasible'] * 100:.0f} % | {', '.join(f'{s} {n}' for s, n in r['statuses'].items())} |")
-    w(f"\nRatios (guess / cold): time {_fmt(h['time_median_s'] / c['time_median_s'])} (target <= "
+    w(f"\nRatios (family model's guess / cold): time {_fmt(h['time_median_s'] / c['time_median_s'])} (target <= "
       f"{HYBRID_TIME_TARGET}), fuel {_fmt(h['fuel_mean'] / c['fuel_mean'], 5)} (target <= {HYBRID_FUEL_TARGET}); "
       f"median guess compute {h['guess_ms_median']:.3f} ms. Ground-truth fuel of the same {k} instances "
       f"{_fmt(hy['gt_fuel_mean'], 5)} (refiner {', '.join(gh)}): cold / ground truth "
       f"{_fmt(c['fuel_mean'] / hy['gt_fuel_mean'], 4)}."
       + (f" Starting from the optimum itself gives time {_fmt(hy['oracle']['time_median_s'] / c['time_median_s'])}"
          "x cold: the refiner's own floor, which no guess can beat." if "oracle" in hy else "") + "\n")
+    if "general" in hy:
+        g = hy["general"]
+        outside = f"; outside its domain, {k - g['served']} of the {k} start cold (cold run reused)" * (g["served"] < k)
+        w(f"General model (`{g['model']}`, same instances, same cold runs): time "
+          f"{_fmt(g['time_median_s'] / c['time_median_s'])}, fuel {_fmt(g['fuel_mean'] / c['fuel_mean'], 5)} "
+          f"(guess / cold); median guess compute {g['guess_ms_median']:.3f} ms (the whole `network_guess` call)"
+          f"{outside}.\n")
 
 
 def _hybrid_section(doc: Doc, fam: str, default, split: dict, scen: list, gh: list[str], fnum: dict,
                     hybrid_n: dict) -> None:
     k = min(hybrid_n[fam], len(scen))
     rec = split if fam in COLD_RECORDED else None
+    general = general_of(doc.models, scen[0])
     hy = hybrid_eval(default, scen[:k], split["fuel"], rec,
-                     oracle=None if (rec is not None or fam in NO_ORACLE) else split)
+                     oracle=None if (rec is not None or fam in NO_ORACLE) else split,
+                     general=None if general is None else general.name, model_dir=doc.model_dir)
     hy["cold_recorded"] = rec is not None
+    hy["model"] = default.name
     fnum["hybrid"] = hy
     c = hy["cold"]
     speed = c["time_median_s"] / max(fnum["models"][default.name]["t_one_ms"] / 1e3, _TINY_S)
     fnum["speedup_vs_refiner"] = speed
     doc.w(f"Speed-up of the network ({default.name}, one sample) over the cold-start refiner's median time "
           f"({_fmt(c['time_median_s'] * 1e3)} ms on this machine): **{speed:,.0f}x**.\n")
-    doc.w(f"Hybrid, first {k} test instances, refine from the network guess (`{default.name}`) vs cold start "
+    also = "" if general is None else f", and from the general model's, `{general.name}`,"
+    doc.w(f"Hybrid, first {k} test instances, refine from the family model's guess (`{default.name}`){also} vs cold start "
           "(the minimum-energy transfer when there is nothing to avoid; else the straight line, then the "
           "collision-free optimum, or for long horizons the plan solved on a 5x coarser grid). A long-horizon "
           "warm start also solves the cold coarse problem and keeps the coarse plan with less fuel, so its "
@@ -401,7 +458,8 @@ def build(out: str | Path = REPORT_PATH, model_dir: str | Path = DEFAULT_MODEL_D
     hybrid_n = {**HYBRID_N, **(hybrid_n or {})}
     t_build = time.perf_counter()
     numbers: dict = {"machine": _machine(), "commit": git_commit(), "families": {}}
-    doc = Doc(fig_dir, load_models(model_dir, reload=True), numbers)
+    model_dir = Path(model_dir).resolve()
+    doc = Doc(fig_dir, model_dir, load_models(model_dir, reload=True), numbers)
     _header(doc)
     _data_section(doc)
     current, hashes = _refiner_versions(doc)
