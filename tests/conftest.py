@@ -1,8 +1,10 @@
-"""Shared fixtures: small hand-made scenarios with known answers, sampled scenarios of every family, and the
-shipped models (the family models alone; the general model of a class, where one is shipped)."""
+"""Shared fixtures: small hand-made scenarios with known answers, sampled scenarios of every family, the
+shipped models (the family models alone; the general model of a class, where one is shipped), and scenarios
+no shipped model serves."""
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from planner import FAMILIES, Scenario, guesses, load_scenario, sample
@@ -85,3 +87,23 @@ def shipped_general():
         pytest.skip(f"no general {name} model is shipped in {guesses.DEFAULT_MODEL_DIR} yet")
 
     return get
+
+
+@pytest.fixture
+def unserved():
+    """unserved(doc): scenario document doc with MAX_OBSTACLES + 1 more obstacles, small and a swarm's width past
+    its agents, so that no shipped model serves it, with or without general models: a family model's signature
+    fixes its obstacle count (0 or 1), a general model's domain holds the counts of its class's draws (at most
+    MAX_OBSTACLES, planner.learning.distribution)."""
+    from planner.learning.distribution import MAX_OBSTACLES
+
+    def add(doc: dict) -> dict:
+        dim = len(doc["agents"][0]["start"]) // 2
+        pos = np.array([a[key][:dim] for a in doc["agents"] for key in ("start", "goal")])
+        low, high = pos.min(axis=0), pos.max(axis=0)
+        width = max(float((high - low).max()), 1.0)
+        added = [{"center": [float(high[0]) + width * (1 + k), *map(float, low[1:])], "radius": 0.05 * width}
+                 for k in range(MAX_OBSTACLES + 1)]
+        return {**doc, "obstacles": [*doc.get("obstacles", []), *added]}
+
+    return add

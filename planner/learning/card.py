@@ -3,7 +3,9 @@
 `model_card` writes the description at training time, with the model's domain (the ranges of its family's
 sampler, `planner.learning.domain`: `guess` serves only scenarios inside them); `annotate` records the model's
 metrics on its family's committed test split, which the tests check the shipped weights against;
-`annotate_domains` (re)writes the domains of existing cards.
+`annotate_domains` (re)writes the domains of existing cards. `annotate_all` and `annotate_domains` walk the
+family models only: a general (set) model's card carries its class's domain (`planner.learning.setdomain`,
+written by `planner.learning.settrain`), and its class has no committed test split.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from planner.learning.domain import DOMAIN_SEEDS, family_domain
 from planner.learning.evaluation import evaluate_split
 from planner.learning.features import feature_layout
 from planner.learning.model import CARD, load
+from planner.learning.setmodel import is_set_model
 from planner.learning.splits import SPLIT, TEST_SPLIT_DIR, load_test_split
 
 LOSS_CURVE_DIGITS = 6  # rounding of the per-epoch losses stored in the card
@@ -144,18 +147,23 @@ def annotate(model_path: str | Path, split_path: str | Path | None = None) -> di
     return got
 
 
+def _family_cards(model_dir: str | Path) -> list[Path]:
+    """The card paths of the family models under model_dir (general models left out)."""
+    return [path for path in sorted(Path(model_dir).glob(f"*/{CARD}")) if not is_set_model(path.parent)]
+
+
 def annotate_all(model_dir: str | Path = DEFAULT_MODEL_DIR) -> None:
-    for card in sorted(Path(model_dir).glob(f"*/{CARD}")):
+    for card in _family_cards(model_dir):
         annotate(card.parent)
 
 
 def annotate_domains(model_dir: str | Path = DEFAULT_MODEL_DIR, seeds: int = DOMAIN_SEEDS) -> dict[str, dict]:
-    """Write each card's `domain` (its family's, `family_domain`) into the cards under model_dir, keeping every
-    other field; returns {model name: domain}. Re-creates the shipped cards' domains:
+    """Write each family model's `domain` (its family's, `family_domain`) into its card under model_dir, keeping
+    every other field; returns {model name: domain}. Re-creates the shipped cards' domains:
     `python -c "from planner.learning.card import annotate_domains; annotate_domains()"`."""
     domains: dict[str, dict] = {}
     written = {}
-    for path in sorted(Path(model_dir).glob(f"*/{CARD}")):
+    for path in _family_cards(model_dir):
         card = json.loads(path.read_text())
         if card["family"] not in domains:
             domains[card["family"]] = family_domain(card["family"], seeds)

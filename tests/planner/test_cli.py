@@ -42,8 +42,8 @@ def test_solve_from_a_networks_guess_is_warm_started(tmp_path, capsys):
     assert doc["metrics"]["feasible"] is True
 
 
-def test_solve_with_init_mlp_and_no_model_refines_from_the_cold_start(tmp_path, capsys):
-    uncovered = {**sample("di2d-1", 3).model_dump(mode="json"), "horizon": 12}  # the model plans 10 steps
+def test_solve_with_init_mlp_and_no_model_refines_from_the_cold_start(tmp_path, capsys, unserved):
+    uncovered = unserved(sample("di2d-1", 3).model_dump(mode="json"))  # more obstacles than any model takes
     assert guess(load_scenario(uncovered)).source == "interpolation"
     doc = solved_by_cli(tmp_path, capsys, uncovered, "--init", "mlp")
     assert doc["solver"]["init"] == "interpolation"

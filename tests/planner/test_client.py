@@ -13,7 +13,7 @@ import httpx
 import numpy as np
 import pytest
 
-from planner import Metrics, SolverStatus, evaluate, load_scenario, sample, sample_swarm
+from planner import Metrics, SolverStatus, evaluate, guess, load_scenario, sample, sample_swarm
 from planner.cli import main
 from planner.client import (
     AsyncClient,
@@ -117,10 +117,10 @@ def test_submit_gives_the_typed_guess_at_once_and_wait_the_feasible_refined_plan
     assert plan.timings.total_ms >= plan.timings.refine_ms > 0
 
 
-def test_a_fallback_guess_says_why_through_the_client(client):
-    scenario = sample_swarm("swarm-2d", 12, 0)  # no shipped model serves 12 agents
+def test_a_fallback_guess_says_why_through_the_client(client, unserved):
+    scenario = load_scenario(unserved(sample_swarm("swarm-2d", 12, 0).model_dump(mode="json")))
     g = client.guess(scenario)
-    assert g.source == "interpolation" and "no model for 12 agents" in g.reason
+    assert g.source == "interpolation" and g.reason == guess(scenario).reason != ""  # the library's reason
 
 
 def test_a_scenario_may_be_a_scenario_a_dict_a_json_file_or_a_plan_document(client, tmp_path):

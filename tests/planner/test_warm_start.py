@@ -4,7 +4,7 @@ import dataclasses
 
 import numpy as np
 
-from planner import guess, refine, sample
+from planner import guess, load_scenario, refine, sample
 from planner.guesses import refine_start
 
 
@@ -17,8 +17,8 @@ def test_a_networks_guess_is_the_start_when_warm_start_is_asked_for():
     assert refine(s, states, controls).warm_started is True
 
 
-def test_the_straight_line_fallback_gives_the_refiners_cold_start():
-    s = sample("di2d-1", 3).model_copy(update={"horizon": 12})  # no shipped model plans 12 steps
+def test_the_straight_line_fallback_gives_the_refiners_cold_start(unserved):
+    s = load_scenario(unserved(sample("di2d-1", 3).model_dump(mode="json")))  # more obstacles than any model takes
     g = guess(s)
     assert g.source == "interpolation"
     assert refine_start(g, warm_start=True) is None

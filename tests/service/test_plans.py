@@ -61,8 +61,8 @@ async def test_warm_start_false_refines_from_the_refiners_cold_start(client):
     assert done["refined"]["solver"]["warm_started"] is False
 
 
-async def test_a_scenario_no_model_covers_is_refined_from_the_refiners_own_cold_start(client):
-    uncovered = {**small(2), "horizon": 12}  # the shipped di2d-1 model plans 10 steps
+async def test_a_scenario_no_model_covers_is_refined_from_the_refiners_own_cold_start(client, unserved):
+    uncovered = unserved(small(2))  # more obstacles than any shipped model takes
     r = await client.post("/v1/plans", json={"scenario": uncovered, "options": {"warm_start": True}})
     assert r.json()["guess"]["source"] == "interpolation"
     assert r.json()["guess"]["model"] is None and "no model covers" in r.json()["guess"]["message"]

@@ -9,13 +9,15 @@ from planner import load_scenario, sample
 from planner.guesses import DEFAULT_MODEL_DIR, model_infos
 from planner.learning.card import annotate_domains
 from planner.learning.domain import BOXES, DOMAIN_MARGIN, SCALARS, domain_violation, family_domain
+from planner.learning.setmodel import ARCHITECTURE
 
 HIDDEN_SEEDS = range(20_000, 20_050)  # beyond the seeds the domains were derived from
 
 
 @pytest.fixture(scope="module")
 def cards():
-    return {info.name: info.card for info in model_infos()}
+    """The shipped family models' cards (a general model's domain is its class's: tests/planner/test_general_guess)."""
+    return {info.name: info.card for info in model_infos() if info.card["architecture"]["type"] != ARCHITECTURE}
 
 
 def test_every_shipped_card_records_its_familys_domain(cards):
@@ -86,3 +88,13 @@ def test_annotate_domains_writes_the_domain_and_keeps_every_other_field(tmp_path
     again = json.loads((tmp_path / "m" / "card.json").read_text())
     assert written == {"di2d-1": again["domain"]} and again["domain"] == family_domain("di2d-1", seeds=5)
     assert {k: v for k, v in again.items() if k != "domain"} == card
+
+
+def test_annotate_domains_leaves_a_general_models_card_as_it_is(tmp_path):
+    # a general (set) model's card holds its class's domain, which no family sampler gives
+    general = {"name": "di2d-general", "family": "di2d", "class": "di2d", "role": "general",
+               "architecture": {"type": ARCHITECTURE}, "domain": {"dynamics": "double_integrator", "dim": 2}}
+    (tmp_path / "g").mkdir()
+    (tmp_path / "g" / "card.json").write_text(text := json.dumps(general))
+    assert annotate_domains(tmp_path, seeds=5) == {}
+    assert (tmp_path / "g" / "card.json").read_text() == text

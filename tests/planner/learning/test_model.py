@@ -114,7 +114,10 @@ def test_least_squares_controls_of_a_model_recover_exact_rollout_controls():
 
 
 def test_model_loads_without_code_execution():
-    for card in DEFAULT_MODEL_DIR.glob(f"*/{CARD}"):
+    # the shipped MLPs (a general model's tensors are its set transformer's, loaded in test_setmodel)
+    cards = [c for c in DEFAULT_MODEL_DIR.glob(f"*/{CARD}") if json.loads(c.read_text())["architecture"]["type"] == "mlp"]
+    assert cards
+    for card in cards:
         tensors = load_file(str(card.parent / WEIGHTS))
         assert all(k.startswith(("layers.", "norm.")) for k in tensors)
 

@@ -146,7 +146,7 @@ def test_only_a_set_models_folder_loads_as_one(tmp_path):
 
     _, model = _nets("cwh")
     assert setmodel.is_set_model(model.path) and model.model_class == "cwh"
-    mlp = next(p for p in sorted(DEFAULT_MODEL_DIR.iterdir()) if (p / setmodel.CARD).exists())
+    mlp = DEFAULT_MODEL_DIR / "di2d-1"  # a shipped family model (an MLP)
     assert not setmodel.is_set_model(mlp) and not setmodel.is_set_model(tmp_path)
     with pytest.raises(ValueError, match="not a general"):
         setmodel.load(mlp)

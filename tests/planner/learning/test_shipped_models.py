@@ -109,9 +109,8 @@ def test_guess_shapes_boundaries_and_controls(models, splits, family):
         assert err_g < 0.5 * err_l
 
 
-def test_uncovered_scenario_falls_back_to_interpolation(models):
-    sc = sample("di2d-1", 0)
-    other = Scenario.model_validate({**sc.model_dump(), "horizon": 12})
+def test_uncovered_scenario_falls_back_to_interpolation(models, unserved):
+    other = Scenario.model_validate(unserved(sample("di2d-1", 0).model_dump(mode="json")))  # too many obstacles
     g = guess(other, MODELS)
     assert g.source == "interpolation" and g.family is None and "no model" in g.message
     states, controls = interpolation(other)
