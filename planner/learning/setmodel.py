@@ -195,8 +195,21 @@ class SetModel:
     def domain(self) -> dict:
         return self.card["domain"]
 
+    def __post_init__(self):
+        """Transposed weights, and each attention's query, key and value maps as one matrix: one product each."""
+        t = self.tensors
+        self._w = {k[: -len(".weight")]: (np.ascontiguousarray(v.T), t[k[: -len(".weight")] + ".bias"])
+                   for k, v in t.items() if k.endswith(".weight") and v.ndim == 2}
+        for b in range(self.arch["layers"]):
+            for kind in ("self_attn", "cross_attn"):
+                p = f"blocks.{b}.{kind}"
+                parts = [self._w[f"{p}.{x}"] for x in "qkv"]
+                self._w[f"{p}.qkv"] = (np.ascontiguousarray(np.concatenate([w for w, _ in parts], axis=1)),
+                                       np.concatenate([c for _, c in parts]))
+
     def _linear(self, prefix: str, x: np.ndarray) -> np.ndarray:
-        return x @ self.tensors[f"{prefix}.weight"].T + self.tensors[f"{prefix}.bias"]
+        w, b = self._w[prefix]
+        return x @ w + b
 
     def _mlp(self, prefix: str, x: np.ndarray) -> np.ndarray:
         return self._linear(f"{prefix}.2", np.maximum(self._linear(f"{prefix}.0", x), 0.0))
@@ -204,13 +217,20 @@ class SetModel:
     def _ln(self, prefix: str, x: np.ndarray) -> np.ndarray:
         return _layer_norm(x, self.tensors[f"{prefix}.weight"], self.tensors[f"{prefix}.bias"])
 
-    def _attention(self, prefix: str, q_in: np.ndarray, kv_in: np.ndarray) -> np.ndarray:
+    def _attention(self, prefix: str, q_in: np.ndarray, kv_in: np.ndarray | None = None) -> np.ndarray:
+        """Multi-head attention of q_in (n, H) over kv_in (m, H); over q_in itself when kv_in is None."""
         heads = self.arch["heads"]
         n, h = q_in.shape
         dh = h // heads
-        q = self._linear(f"{prefix}.q", q_in).reshape(n, heads, dh).transpose(1, 0, 2)
-        k = self._linear(f"{prefix}.k", kv_in).reshape(-1, heads, dh).transpose(1, 2, 0)
-        v = self._linear(f"{prefix}.v", kv_in).reshape(-1, heads, dh).transpose(1, 0, 2)
+        if kv_in is None:
+            q, k, v = np.split(self._linear(f"{prefix}.qkv", q_in), 3, axis=1)
+        else:
+            w, b = self._w[f"{prefix}.qkv"]
+            q = q_in @ w[:, :h] + b[:h]
+            k, v = np.split(kv_in @ w[:, h:] + b[h:], 2, axis=1)
+        q = q.reshape(n, heads, dh).transpose(1, 0, 2)
+        k = k.reshape(-1, heads, dh).transpose(1, 2, 0)
+        v = v.reshape(-1, heads, dh).transpose(1, 0, 2)
         att = _softmax(q @ k / math.sqrt(dh))  # (heads, n, m)
         return self._linear(f"{prefix}.o", (att @ v).transpose(1, 0, 2).reshape(n, h))
 
@@ -224,7 +244,7 @@ class SetModel:
         o = np.concatenate([self.tensors["null_obstacle"][None], o])
         for b in range(a["layers"]):
             x = self._ln(f"blocks.{b}.ln_self", h)
-            h = h + self._attention(f"blocks.{b}.self_attn", x, x)
+            h = h + self._attention(f"blocks.{b}.self_attn", x)
             h = h + self._attention(f"blocks.{b}.cross_attn", self._ln(f"blocks.{b}.ln_cross", h), o)
             h = h + self._mlp(f"blocks.{b}.ffn", self._ln(f"blocks.{b}.ln_ffn", h))
         out = self._mlp("head", self._ln("ln_head", h))
