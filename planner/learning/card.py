@@ -5,7 +5,8 @@ sampler, `planner.learning.domain`: `guess` serves only scenarios inside them); 
 metrics on its family's committed test split, which the tests check the shipped weights against;
 `annotate_domains` (re)writes the domains of existing cards. `annotate_all` and `annotate_domains` walk the
 family models only: a general (set) model's card carries its class's domain (`planner.learning.setdomain`,
-written by `planner.learning.settrain`), and its class has no committed test split.
+written by `planner.learning.settrain`), and its metrics on its class's committed test split are recorded by
+`planner.learning.setsplit.annotate`.
 """
 
 from __future__ import annotations
