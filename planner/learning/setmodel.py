@@ -16,7 +16,8 @@ and permutations of the agents or of the obstacles change nothing but the units 
 Network (`build_torch` for training, `SetModel.raw` in numpy for serving, the same arithmetic):
     embed: Linear-ReLU-Linear per token -> [block] x layers -> LayerNorm-Linear-ReLU-Linear per agent
     block: h += SelfAttention(LN h) over the agents; h += CrossAttention(LN h, obstacles); h += FFN(LN h)
-    output: M candidate plans per agent, each the controls w = u / u_max at K knots of a normalized time grid.
+    output: M candidate plans per agent, each the controls w = u / u_unit at K knots of a normalized time grid;
+                u_unit is u_max, or for CWH the RMS of the minimum-energy controls (`control_unit`).
 
 Candidates reach the scenario's horizon through a fixed linear dynamics layer: w is interpolated to the T steps
 (`knot_matrix`), the controls u are projected onto those that reach the goal exactly (u = u_me + P u, with the
@@ -50,6 +51,8 @@ ARCHITECTURE = "set"
 T_SCALE = 20.0  # horizons are given to the network as T / T_SCALE: order one across the classes' ranges
 N_GLOBAL = 5
 LN_EPS = 1e-5  # torch's LayerNorm default, which the numpy pass must match
+CONTROL_UNITS = ("u_max", "min_energy")
+MIN_CONTROL_UNIT = 1e-6  # of u_max: a unit for a scenario whose minimum-energy controls vanish (nothing to do)
 
 
 @dataclass(frozen=True)
@@ -135,14 +138,29 @@ def knot_matrix(horizon: int, knots: int) -> np.ndarray:
     return m
 
 
-def dynamics_layer(scenario: Scenario, frame: Frame, w_knots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Candidate knots w (M, N, K, nu) -> states (M, N, T+1, nx) and controls (M, N, T, nu) in scenario units,
-    through the exact dynamics: boundary states met, controls rolled out."""
+def control_unit(scenario: Scenario, frame: Frame, unit: str = "u_max") -> float:
+    """The control, in frame units, that an output w = 1 stands for (CONTROL_UNITS): u_max, or the root mean
+    square of the scenario's minimum-energy controls, for classes whose optimal burns are a small fraction of
+    u_max (CWH's PRO-to-PRO transfers burn about 1 % of it), where errors in units of u_max swamp the plan."""
+    if unit == "u_max":
+        return reach(scenario, frame) / scenario.horizon**2
+    if unit != "min_energy":
+        raise ValueError(f"control unit: unknown {unit!r}; choose one of {', '.join(CONTROL_UNITS)}")
+    k_me = control_maps(dimensionless_signature(scenario))[0]
+    d = scenario.dim
+    u_me = np.concatenate([frame.states_in(scenario.starts, d), frame.states_in(scenario.goals, d)], axis=1) @ k_me.T
+    return max(float(np.sqrt((u_me**2).mean())), MIN_CONTROL_UNIT * reach(scenario, frame) / scenario.horizon**2)
+
+
+def dynamics_layer(scenario: Scenario, frame: Frame, w_knots: np.ndarray, unit: str = "u_max"
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate knots w (M, N, K, nu) in control units `unit` -> states (M, N, T+1, nx) and controls (M, N, T, nu)
+    in scenario units, through the exact dynamics: boundary states met, controls rolled out."""
     sig = dimensionless_signature(scenario)
     k_me, proj, phi0, psi = control_maps(sig)
     d, t, nu = scenario.dim, scenario.horizon, scenario.nu
     m, n = w_knots.shape[:2]
-    scale = reach(scenario, frame) / t**2  # w -> controls in frame units
+    scale = control_unit(scenario, frame, unit)  # w -> controls in frame units
     u = np.einsum("tk,mnkj->mntj", knot_matrix(t, w_knots.shape[2]), w_knots).reshape(m, n, t * nu) * scale
     x0 = frame.states_in(scenario.starts, d)
     xt = frame.states_in(scenario.goals, d)
@@ -256,7 +274,7 @@ class SetModel:
         exact; controls may exceed u_max (the caller finishes them)."""
         frame = Frame.of(scenario)
         agents, obstacles = tokens(scenario, frame)
-        return dynamics_layer(scenario, frame, self.raw(agents, obstacles))
+        return dynamics_layer(scenario, frame, self.raw(agents, obstacles), self.arch.get("control_unit", "u_max"))
 
 
 def save(out_dir: str | Path, state_dict: dict[str, np.ndarray], card: dict) -> None:

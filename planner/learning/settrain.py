@@ -4,7 +4,7 @@
 splits them by seed (`planner.learning.splits.split_of`: train, validation, test), and fits the set transformer
 with Adam: each scenario scores its best candidate plan (winner takes all) plus WTA_SPREAD times the mean over
 candidates, so no candidate is left untrained. The score of a candidate, after the dynamics layer, is the mean
-squared error of its controls w = u / u_max plus POSITION_WEIGHT times that of its positions in units of the
+squared error of its controls w = u / u_unit (`CONTROL_UNIT`) plus POSITION_WEIGHT times that of its positions in units of the
 required separation d: collisions are a matter of a fraction of d. Each batch is mapped by a random symmetry of
 the dynamics (`symmetries`: axis permutations and reflections), which multiplies the data at no solver cost.
 Batches hold scenarios of one horizon (one set of dynamics-layer matrices), padded to their largest swarm. The
@@ -32,9 +32,9 @@ from planner.learning.setmodel import (
     ARCHITECTURE,
     N_GLOBAL,
     Frame,
+    control_unit,
     dimensionless_signature,
     knot_matrix,
-    reach,
     save,
     tokens,
 )
@@ -47,6 +47,9 @@ WTA_SPREAD = 0.05
 POSITION_WEIGHT = 1.0
 MAX_TOKENS = 1024  # agents per batch (padded): a few scenarios of 50 agents, many of a few
 KNOTS = {"di2d": 20, "di3d": 20, "cwh": 50}  # the classes' longest horizons: a knot per step at most
+# The control unit of each class's outputs (setmodel.control_unit): CWH's optimal burns are about 1 % of u_max,
+# so in units of u_max the network's errors outweighed the plan (its fuel was hundreds of times the refiner's).
+CONTROL_UNIT = {"di2d": "u_max", "di3d": "u_max", "cwh": "min_energy"}
 DEFAULTS = {"hidden": 64, "heads": 4, "layers": 3, "candidates": 4, "lr": 1e-3, "epochs": 200, "max_minutes": 30.0,
             "seed": 0, "threads": 2, "patience": 25,
             "augment": 1}
@@ -68,9 +71,10 @@ class Example:
     r_over_d: float
 
 
-def example(record: dict) -> Example:
+def example(record: dict, unit: str = "u_max") -> Example:
     scenario = Scenario.model_validate_json(record["scenario"], context={"limits": Limits.unlimited()})
     frame = Frame.of(scenario)
+    scale = control_unit(scenario, frame, unit)
     agents, obstacles = tokens(scenario, frame)
     d = scenario.dim
     sig = dimensionless_signature(scenario)
@@ -79,8 +83,8 @@ def example(record: dict) -> Example:
         seed=int(record["seed"]), key=(sig["dynamics"], d, sig["mean_motion"], sig["horizon"]),
         agents=agents.astype(np.float32), obstacles=obstacles.astype(np.float32),
         x0=frame.states_in(scenario.starts, d), xt=frame.states_in(scenario.goals, d),
-        w=record["controls"] / scenario.u_max, pos=states[..., :d] * frame.length / frame.separation,
-        scale=reach(scenario, frame) / scenario.horizon**2, r_over_d=frame.length / frame.separation,
+        w=record["controls"] * scenario.dt**2 / frame.length / scale,
+        pos=states[..., :d] * frame.length / frame.separation, scale=scale, r_over_d=frame.length / frame.separation,
     )
 
 
@@ -352,7 +356,7 @@ def train(name: str, data_dir: str | Path, out_dir: str | Path, options: dict | 
         seen += 1
         statuses[str(rec["status"])] += 1
         if bool(rec["feasible"]):
-            by_split[int(split_of(int(rec["seed"])))].append(example(rec))
+            by_split[int(split_of(int(rec["seed"])))].append(example(rec, CONTROL_UNIT[name]))
     if len(by_split[TRAIN]) < 10 or not by_split[VAL]:
         raise ValueError(f"{data_dir}: {len(by_split[TRAIN])} training and {len(by_split[VAL])} validation "
                          f"records of class {name}: too few to train")
@@ -363,12 +367,12 @@ def train(name: str, data_dir: str | Path, out_dir: str | Path, options: dict | 
         "name": f"{name}-general", "family": name, "class": name, "role": "general",
         "architecture": {"type": ARCHITECTURE, "hidden": opts["hidden"], "heads": opts["heads"],
                          "layers": opts["layers"], "candidates": opts["candidates"], "knots": opts["knots"],
-                         "nu": first.key[1], "agent_features": int(first.agents.shape[1]),
+                         "control_unit": CONTROL_UNIT[name], "nu": first.key[1], "agent_features": int(first.agents.shape[1]),
                          "obstacle_features": int(first.obstacles.shape[1]), "global_features": N_GLOBAL,
                          "parameters": int(sum(v.size for v in state.values()))},
         "loss": {"wta_spread": WTA_SPREAD, "position_weight": POSITION_WEIGHT,
                  "text": "per scenario: min over candidates + WTA_SPREAD * mean over candidates of "
-                         "[MSE of w = u / u_max + POSITION_WEIGHT * MSE of positions / d], after the dynamics layer"},
+                         "[MSE of w = u / u_unit + POSITION_WEIGHT * MSE of positions / d], after the dynamics layer"},
         "training": {**{k: opts[k] for k in DEFAULTS}, "epochs_run": hist["epochs"], "best_epoch": hist["best_epoch"],
                      "stopped": hist["stopped"], "best_val": hist["best_val"], "train_s": round(hist["train_s"], 1),
                      "loss_curve": {"train": [round(v, 6) for v in hist["train"]],

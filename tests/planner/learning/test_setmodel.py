@@ -150,3 +150,31 @@ def test_only_a_set_models_folder_loads_as_one(tmp_path):
     assert not setmodel.is_set_model(mlp) and not setmodel.is_set_model(tmp_path)
     with pytest.raises(ValueError, match="not a general"):
         setmodel.load(mlp)
+
+
+@pytest.mark.parametrize("unit", setmodel.CONTROL_UNITS)
+@pytest.mark.parametrize("case", ["di2d with obstacles", "cwh"])
+def test_a_zero_output_is_the_minimum_energy_transfer_in_either_control_unit(case, unit):
+    # w = 0 leaves only u_me: the least-norm controls that reach every goal (closed form: pinv of the map u -> x(T))
+    from planner.dynamics import horizon_maps
+
+    s = _scenario(case)
+    zero = np.zeros((1, s.n_agents, 7, s.nu))
+    states, controls = setmodel.dynamics_layer(s, Frame.of(s), zero, unit)
+    maps = horizon_maps(s)
+    expected = maps.min_energy(s.starts, s.goals).reshape(s.n_agents, s.horizon, s.nu)
+    np.testing.assert_allclose(controls[0], expected, rtol=1e-7, atol=1e-12 * s.u_max)
+    np.testing.assert_array_equal(states[0, :, -1], s.goals)
+
+
+def test_the_min_energy_control_unit_is_the_rms_of_the_minimum_energy_controls_in_frame_units():
+    from planner.dynamics import horizon_maps
+
+    s = _scenario("cwh")
+    frame = Frame.of(s)
+    u_me = horizon_maps(s).min_energy(s.starts, s.goals)  # scenario units
+    rms = float(np.sqrt((u_me**2).mean())) * s.dt**2 / frame.length
+    assert setmodel.control_unit(s, frame, "min_energy") == pytest.approx(rms, rel=1e-9)
+    assert setmodel.control_unit(s, frame, "u_max") == pytest.approx(s.u_max * s.dt**2 / frame.length, rel=1e-12)
+    with pytest.raises(ValueError, match="control unit"):
+        setmodel.control_unit(s, frame, "watts")
