@@ -40,7 +40,7 @@ class Violations:
     obstacle: float
 
     def max(self) -> float:
-        return max(asdict(self).values())
+        return max(self.dynamics, self.control, self.boundary, self.collision, self.obstacle)
 
 
 @dataclass

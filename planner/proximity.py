@@ -8,6 +8,8 @@ N^2. Both give the same pairs, in the same order.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -20,6 +22,15 @@ def _dense(n: int, steps: int) -> bool:
     return n * (n - 1) // 2 * steps <= DENSE_PAIR_STEPS
 
 
+@lru_cache(maxsize=64)
+def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """np.triu_indices(n, 1), cached read-only: a service asks for the same swarm sizes again and again."""
+    iu, ju = np.triu_indices(n, 1)
+    iu.setflags(write=False)
+    ju.setflags(write=False)
+    return iu, ju
+
+
 def near_pairs(positions: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Every agent pair closer than radius at some step: (i, j, t, dist), each (K,), i < j, sorted by (i, j, t).
 
@@ -29,7 +40,7 @@ def near_pairs(positions: np.ndarray, radius: float) -> tuple[np.ndarray, np.nda
         empty = np.zeros(0, dtype=int)
         return empty, empty, empty, np.zeros(0)
     if _dense(n, steps):
-        iu, ju = np.triu_indices(n, 1)
+        iu, ju = _pairs(n)
         dist = np.linalg.norm(positions[iu] - positions[ju], axis=-1)  # (P, S)
         p, t = np.nonzero(dist < radius)
         return iu[p], ju[p], t, dist[p, t]
@@ -49,7 +60,7 @@ def min_pair_distance(positions: np.ndarray) -> float:
     """The smallest distance between two agents over all steps; positions (N, S, d), N >= 2."""
     n, steps = positions.shape[:2]
     if _dense(n, steps):
-        iu, ju = np.triu_indices(n, 1)
+        iu, ju = _pairs(n)
         return float(np.linalg.norm(positions[iu] - positions[ju], axis=-1).min())
     best = np.inf
     for t in range(steps):

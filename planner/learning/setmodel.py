@@ -177,9 +177,9 @@ def dynamics_layer(scenario: Scenario, frame: Frame, w_knots: np.ndarray, unit: 
 
 
 def _layer_norm(x: np.ndarray, gain: np.ndarray, bias: np.ndarray) -> np.ndarray:
-    mu = x.mean(axis=-1, keepdims=True)
-    var = ((x - mu) ** 2).mean(axis=-1, keepdims=True)
-    return (x - mu) / np.sqrt(var + LN_EPS) * gain + bias
+    centred = x - x.sum(axis=-1, keepdims=True) * (1.0 / x.shape[-1])  # sums, not np.mean: less overhead per call
+    var = np.einsum("ij,ij->i", centred, centred)[:, None] * (1.0 / x.shape[-1])
+    return centred * (gain / np.sqrt(var + LN_EPS)) + bias
 
 
 def _softmax(z: np.ndarray) -> np.ndarray:
