@@ -240,12 +240,14 @@ class SetModel:
         heads = self.arch["heads"]
         n, h = q_in.shape
         dh = h // heads
+        w, b = self._w[f"{prefix}.qkv"]
         if kv_in is None:
-            q, k, v = np.split(self._linear(f"{prefix}.qkv", q_in), 3, axis=1)
+            qkv = q_in @ w + b
+            q, k, v = qkv[:, :h], qkv[:, h : 2 * h], qkv[:, 2 * h :]
         else:
-            w, b = self._w[f"{prefix}.qkv"]
             q = q_in @ w[:, :h] + b[:h]
-            k, v = np.split(kv_in @ w[:, h:] + b[h:], 2, axis=1)
+            kv = kv_in @ w[:, h:] + b[h:]
+            k, v = kv[:, :h], kv[:, h:]
         q = q.reshape(n, heads, dh).transpose(1, 0, 2)
         k = k.reshape(-1, heads, dh).transpose(1, 2, 0)
         v = v.reshape(-1, heads, dh).transpose(1, 0, 2)
