@@ -24,6 +24,7 @@ Every statistic carries its sample size (`n`); the file records the machine, the
 model's card (name, path, creation, code version). The whole run holds BLAS to one thread.
 
     python bench/learned.py [--quick] [--models DIR] [--parts coverage quality latency] [--out FILE]
+                            [--keep-other-parts]
 
 --quick: a few seeds per case (a smoke check, under a minute); the default takes about 15-20 minutes on a
 2-core machine (more while other jobs run). --models: the folder of models (default: the shipped
@@ -82,6 +83,8 @@ DEFAULT = Size(coverage=3000,
 QUICK = Size(coverage=20, quality={"swarm-2d": {5: 2, 10: 2, 20: 2, 50: 1}, "pro": {2: 2, 5: 2, 10: 2, 20: 1},
                                    "swarm-3d": {5: 2, 10: 2, 20: 1}}, paper=2, latency=3, latency_large=1)
 PAPER = ("di2d-1", "di2d-10", "pro-1", "pro-10")
+PARTS = ("coverage", "quality", "latency")
+PART_KEYS = {"coverage": ("coverage",), "quality": ("cases", "skipped"), "latency": ("latency",)}
 
 
 # ---------- statistics (every one with its sample size) ----------
@@ -431,7 +434,7 @@ def warm_up(models: dict, model_dir: Path) -> None:
         network_guess(sample_class(cls, SEED0), model_dir, m.name)
 
 
-def run(size: Size, size_name: str, model_dir: Path, parts: list[str], out: Path) -> dict:
+def run(size: Size, size_name: str, model_dir: Path, parts: list[str], out: Path, keep: bool = False) -> dict:
     from planner.guesses import single_thread
     from planner.sysinfo import load_average
 
@@ -440,6 +443,15 @@ def run(size: Size, size_name: str, model_dir: Path, parts: list[str], out: Path
     if not models:
         raise SystemExit(f"error: no general model (card role 'general') under {model_dir}")
     doc = header(size_name, models, model_dir)
+    here = {"commit": doc["commit"], "date": doc["date"], "load_average_start": doc["load_average_start"]}
+    doc["provenance"] = {part: here for part in parts}
+    if keep and out.exists():  # the parts not rerun, as the file had them, with where they came from
+        old = json.loads(out.read_text())
+        for part in PARTS:
+            if part not in parts and all(k in old for k in PART_KEYS[part]):
+                doc.update({k: old[k] for k in PART_KEYS[part]})
+                doc["provenance"][part] = old.get("provenance", {}).get(part, {
+                    k: old.get(k) for k in ("commit", "date", "load_average_start")})
     with single_thread():
         warm_up(models, model_dir)
         if "coverage" in parts:
@@ -465,15 +477,16 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a few seeds per case: a smoke check")
     ap.add_argument("--models", type=Path, default=DEFAULT_MODEL_DIR, help="folder of models (default: shipped)")
-    ap.add_argument("--parts", nargs="*", choices=("coverage", "quality", "latency"),
-                    default=["coverage", "quality", "latency"], help="quality includes the hybrid runs")
+    ap.add_argument("--parts", nargs="*", choices=PARTS, default=list(PARTS), help="quality includes the hybrid runs")
     ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--keep-other-parts", action="store_true",
+                    help="keep the parts not rerun from the existing --out file (each part records its commit and date)")
     args = ap.parse_args(argv)
     if not args.models.is_dir():
         print(f"error: --models: {args.models} is not a folder", file=sys.stderr)
         return 2
     doc = run(QUICK if args.quick else DEFAULT, "quick" if args.quick else "default", args.models.resolve(),
-              args.parts, args.out)
+              args.parts, args.out, args.keep_other_parts)
     print(f"wrote {args.out} in {doc['wall_s']:.0f} s")
     return 0
 
