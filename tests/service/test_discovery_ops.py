@@ -66,6 +66,22 @@ async def test_a_sample_at_the_configured_agent_limit_is_accepted_and_one_past_i
     assert past_cap.status_code == 422 and "13 agents exceed the limit of 12" in past_cap.json()["detail"][0]["msg"]
 
 
+async def test_a_family_whose_scenarios_exceed_the_configured_horizon_or_obstacles_is_refused_by_name(tmp_path):
+    # pro-1 has 100 steps and di2d-1 one obstacle: a service capped below them must not hand them out
+    async with Running(make_settings(tmp_path, max_horizon=50, max_obstacles=0)) as c:
+        pro = await c.get("/v1/scenarios/sample", params={"family": "pro-1"})
+        swarm = await c.get("/v1/scenarios/sample", params={"family": "pro", "agents": 3})
+        obstacle = await c.get("/v1/scenarios/sample", params={"family": "di2d-1"})
+        fits = await c.get("/v1/scenarios/sample", params={"family": "di2d-10"})
+        planned = await c.post("/v1/guess", json={"scenario": fits.json()})
+    for r, what in ((pro, "100 steps, above this service's limit of 50 (PLANNER_MAX_HORIZON)"),
+                    (swarm, "100 steps, above this service's limit of 50 (PLANNER_MAX_HORIZON)"),
+                    (obstacle, "1 obstacle, above this service's limit of 0 (PLANNER_MAX_OBSTACLES)")):
+        (item,) = r.json()["detail"]
+        assert r.status_code == 422 and item["loc"] == ["query", "family"] and what in item["msg"]
+    assert fits.status_code == 200 and planned.status_code == 200
+
+
 def test_the_openapi_document_bounds_the_sampled_agents_by_the_configured_limit(tmp_path):
     op = create_app(make_settings(tmp_path, max_agents=7)).openapi()["paths"]["/v1/scenarios/sample"]["get"]
     agents = next(p for p in op["parameters"] if p["name"] == "agents")

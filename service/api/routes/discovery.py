@@ -53,15 +53,27 @@ async def get_sample(
         if agents is not None:
             raise unprocessable(AGENTS_LOC, f"{family} is one of the paper's fixed-size families; those sized by "
                                             f"agents are {', '.join(SWARM_FAMILIES)}")
-        return json_response(sample(family, seed).model_dump(mode="json"))
+        return json_response(_admitted(sample(family, seed), family, svc.settings.limits).model_dump(mode="json"))
     if agents is None:
         raise unprocessable(AGENTS_LOC, f"{family} is sized by agents; give the number of agents")
     limit = svc.settings.limits.max_agents
     if agents > limit:
         raise unprocessable(AGENTS_LOC, f"{agents} agents exceed the limit of {limit}")
     # A large swarm takes a noticeable time to place and encode: done in a worker thread, off the event loop.
-    return json_response(await run_in_threadpool(_swarm_document, family, agents, seed))
+    return json_response(await run_in_threadpool(_swarm_document, family, agents, seed, svc.settings.limits))
 
 
-def _swarm_document(family: str, agents: int, seed: int) -> dict:
-    return sample_swarm(family, agents, seed).model_dump(mode="json")
+def _swarm_document(family: str, agents: int, seed: int, limits) -> dict:
+    return _admitted(sample_swarm(family, agents, seed), family, limits).model_dump(mode="json")
+
+
+def _admitted(scenario: Scenario, family: str, limits) -> Scenario:
+    """The sampled scenario, or a 422 naming the family when this service's size limits would refuse it (a
+    service run with PLANNER_MAX_HORIZON below 100 cannot plan a PRO transfer, so it does not sample one)."""
+    for size, limit, setting in ((scenario.horizon, limits.max_horizon, "PLANNER_MAX_HORIZON"),
+                                 (scenario.n_obstacles, limits.max_obstacles, "PLANNER_MAX_OBSTACLES")):
+        if size > limit:
+            what = ("step" if setting == "PLANNER_MAX_HORIZON" else "obstacle") + ("s" if size != 1 else "")
+            raise unprocessable(["query", "family"], f"{family} scenarios have {size} {what}, above this service's "
+                                                     f"limit of {limit} ({setting})")
+    return scenario
