@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from planner.dynamics import discrete, horizon_maps
-from planner.metrics import FEASIBILITY_TOL, Metrics, evaluate, state_scale
+from planner.metrics import FEASIBILITY_TOL, Metrics, dynamics_residual, evaluate, state_scale
 from planner.scenario import Scenario
 
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parent / "models"  # package data: ships with the package
@@ -320,10 +320,17 @@ def _network_plan(m, scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
     """The model's plan for scenario, finished exactly: states (N, T+1, nx), controls (N, T, nu). x(T), which
     finishing lands on the goal to rounding, is pinned to it."""
     from planner.learning.features import features
-    from planner.refiner.finish import finish
 
     _, controls = m.predict(features(scenario)[None])
-    states, controls = finish(scenario, controls[0], horizon_maps(scenario))
+    return _finished(scenario, controls[0])
+
+
+def _finished(scenario: Scenario, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A network's controls (N, T, nu) finished exactly (`planner.refiner.finish.finish`), x(T), which finishing
+    lands on the goal to rounding, pinned to it: states (N, T+1, nx), controls (N, T, nu)."""
+    from planner.refiner.finish import finish
+
+    states, controls = finish(scenario, controls, horizon_maps(scenario))
     states[:, -1] = scenario.goals
     return states, controls
 
@@ -356,14 +363,10 @@ def candidate_order(scenario: Scenario, states: np.ndarray, controls: np.ndarray
 def _general_plan(m, scenario: Scenario) -> tuple[np.ndarray, np.ndarray, Metrics]:
     """A general model's plan for scenario: its candidates ordered by `candidate_order`, the first
     GENERAL_FINISHED finished exactly (x(T) pinned to the goal), the best by `rank` of their exact metrics."""
-    from planner.refiner.finish import finish
-
     states, controls = m.candidates(scenario)
-    maps = horizon_maps(scenario)
     best = None
     for k in candidate_order(scenario, states, controls)[:GENERAL_FINISHED]:
-        plan_states, plan_controls = finish(scenario, controls[k], maps)
-        plan_states[:, -1] = scenario.goals
+        plan_states, plan_controls = _finished(scenario, controls[k])
         metrics = evaluate(scenario, plan_states, plan_controls)
         if best is None or rank(metrics) < rank(best[2]):
             best = (plan_states, plan_controls, metrics)
@@ -399,8 +402,7 @@ def _breaks_dynamics(scenario: Scenario, states: np.ndarray, controls: np.ndarra
     """Whether a plan's dynamics residual alone makes it infeasible, measured as `planner.metrics.evaluate`
     measures it (relative to the state scale): a feasible plan then beats it by `rank` whatever its other
     metrics, so the straight line (a rest-to-rest line breaks the dynamics) need not be evaluated in full."""
-    a, b = discrete(scenario)
-    residual = np.abs(states[:, 1:] - states[:, :-1] @ a.T - controls @ b.T)
+    residual = dynamics_residual(scenario, states, controls)
     return bool((residual / state_scale(scenario)).max(initial=0.0) > FEASIBILITY_TOL)
 
 

@@ -72,14 +72,19 @@ def obstacle_distances(scenario: Scenario, positions: np.ndarray) -> np.ndarray:
     return np.linalg.norm(diff, axis=-1)
 
 
+def dynamics_residual(scenario: Scenario, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+    """|x(t+1) - A x(t) - B u(t)| (N, T, nx) of states (N, T+1, nx) and controls (N, T, nu), exact dynamics."""
+    a, b = discrete(scenario)
+    return np.abs(states[:, 1:] - states[:, :-1] @ a.T - controls @ b.T)
+
+
 def evaluate(scenario: Scenario, states: np.ndarray, controls: np.ndarray, tol: float = FEASIBILITY_TOL) -> Metrics:
     """Metrics of states (N, T+1, nx) and controls (N, T, nu)."""
-    a, b = discrete(scenario)
     d = scenario.dim
     scale = state_scale(scenario)
 
     fuel_per_agent = (np.abs(controls).sum(axis=(1, 2)) * scenario.dt).tolist()
-    residual = np.abs(states[:, 1:] - states[:, :-1] @ a.T - controls @ b.T)
+    residual = dynamics_residual(scenario, states, controls)
     boundary = np.abs(np.concatenate([states[:, 0] - scenario.starts, states[:, -1] - scenario.goals]))
     excess = np.maximum(np.abs(controls) - scenario.u_max, 0.0)
 

@@ -108,3 +108,14 @@ def solved_by_cli(tmp_path, capsys, scenario: dict, *args: str) -> dict:
     assert main(["solve", str(scen), *args, "-o", str(plan)]) == 0
     capsys.readouterr()
     return json.loads(plan.read_text())
+
+
+def cli_exit(capsys, *argv: str) -> tuple[int, list[str]]:
+    """`planner ARGV...` run in process: its exit code (argparse's SystemExit included) and its stderr lines."""
+    from planner.cli import main
+
+    try:
+        code = main(list(argv))
+    except SystemExit as exc:
+        code = exc.code
+    return code, capsys.readouterr().err.splitlines()

@@ -82,10 +82,10 @@ def summary(data_dir: str | Path, name: str) -> dict:
     statuses: dict[str, int] = {}
     for r in recs:
         statuses[str(r["status"])] = statuses.get(str(r["status"]), 0) + 1
+    agents = [len(json.loads(r["scenario"])["agents"]) for r in recs]
     return {"records": len(recs), "feasible": int(sum(bool(r["feasible"]) for r in recs)), "statuses": statuses,
             "solve_s": {"median": float(np.median(solve)), "mean": float(solve.mean()), "total": float(solve.sum())},
-            "agents": [int(min(json.loads(r["scenario"])["agents"].__len__() for r in recs)),
-                       int(max(json.loads(r["scenario"])["agents"].__len__() for r in recs))]}
+            "agents": [min(agents), max(agents)]}
 
 
 def main(argv: list[str] | None = None) -> int:

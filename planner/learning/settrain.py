@@ -157,13 +157,14 @@ def _batches(examples: list[Example], rng: np.random.Generator | None) -> list[l
     for group in groups.values():
         order = rng.permutation(len(group)) if rng is not None else np.arange(len(group))
         chunk: list[Example] = []
+        width = 0  # the largest swarm in chunk: every scenario of the batch is padded to it
         for i in order:
             ex = group[i]
-            width = max([len(e.agents) for e in chunk] + [len(ex.agents)])
-            if chunk and width * (len(chunk) + 1) > MAX_TOKENS:
+            if chunk and max(width, len(ex.agents)) * (len(chunk) + 1) > MAX_TOKENS:
                 batches.append(chunk)
-                chunk = []
+                chunk, width = [], 0
             chunk.append(ex)
+            width = max(width, len(ex.agents))
         if chunk:
             batches.append(chunk)
     if rng is not None:

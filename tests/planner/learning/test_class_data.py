@@ -15,6 +15,7 @@ from planner.learning import class_data  # noqa: E402
 from planner.learning.distribution import sample_class  # noqa: E402
 from planner.metrics import evaluate  # noqa: E402
 from planner.scenario import Limits, Scenario  # noqa: E402
+from tests.cases import cli_exit  # noqa: E402
 
 
 def _small_seeds(name: str, count: int, most_agents: int = 5) -> list[int]:
@@ -104,11 +105,7 @@ def test_records_leave_out_infeasible_plans_unless_asked_and_summary_counts_them
 
 
 def _cli(capsys, *argv: str) -> tuple[int, list[str]]:
-    try:
-        code = main(["datagen-class", *argv])
-    except SystemExit as exc:
-        code = exc.code
-    return code, capsys.readouterr().err.splitlines()
+    return cli_exit(capsys, "datagen-class", *argv)
 
 
 @pytest.mark.parametrize(("argv", "message"), [

@@ -17,6 +17,7 @@ from planner.learning import class_data, setdomain, setmodel, settrain  # noqa: 
 from planner.learning.distribution import sample_class  # noqa: E402
 from planner.learning.splits import TEST, TRAIN, VAL, split_of  # noqa: E402
 from planner.scenario import Limits, Scenario  # noqa: E402
+from tests.cases import cli_exit  # noqa: E402
 
 SMALL = {"epochs": 2, "threads": 1, "hidden": 16, "heads": 4, "layers": 1, "candidates": 2, "patience": 5}
 DOMAIN_SEEDS = 200  # the card's domain from fewer draws than the default: the same code, a quicker test
@@ -100,11 +101,7 @@ def test_too_few_records_are_a_value_error_naming_the_folder(records, tmp_path):
 
 
 def _cli(capsys, *argv: str) -> tuple[int, list[str]]:
-    try:
-        code = main(["train-general", *argv])
-    except SystemExit as exc:
-        code = exc.code
-    return code, capsys.readouterr().err.splitlines()
+    return cli_exit(capsys, "train-general", *argv)
 
 
 @pytest.mark.parametrize(("argv", "message"), [
