@@ -2,12 +2,15 @@
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 
 from planner.dynamics import discrete, rollout
 from planner.families import sample
 from planner.scenario import Scenario
+
+TEST_DATA = Path(__file__).resolve().parent / "data"  # committed test splits and stored reference points
 
 
 def small(seed: int = 1) -> dict:

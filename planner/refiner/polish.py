@@ -46,6 +46,10 @@ HIGHS_OPTIONS = {
     "presolve": "off",  # these LPs have no redundant rows or fixed columns to remove; presolve costs a solve's time
     "primal_feasibility_tolerance": 1e-9,  # on rows in units of the state scale: far inside evaluate's tolerance
     "dual_feasibility_tolerance": 1e-9,  # optimal to the same digits
+    # No scaling by HiGHS: the rows are already in units of the state scale and the columns in [0, 1]. Its own
+    # scaling made the tolerances apply to rescaled rows, and CWH's terminal rows then missed their goals by
+    # 1e-5 of the state scale (an "optimal" LP whose plan `evaluate` rejects).
+    "simplex_scale_strategy": 0,
 }
 IPM_MAX_CONTROLS = 60  # a cold LP of agents with at most this many controls each (short horizons, sparse rows) ...
 IPM_MIN_AGENTS = 50  # ... and at least this many agents goes to HiGHS's interior-point method with crossover, far

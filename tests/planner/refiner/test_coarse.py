@@ -1,16 +1,13 @@
 """Long horizons start from the plan on a coarser grid: an exact fine plan, and for a warm start the better
 of its own coarse plan and the cold one."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from planner import RefinerSettings, Scenario, SolverStatus, refine, sample
 from planner.guesses import guess, min_energy
 from planner.refiner import StartSettings, rollout
-
-TEST_DATA = Path(__file__).resolve().parents[2] / "data"  # the committed test splits
+from tests.cases import TEST_DATA
 
 
 def test_coarse_controls_held_over_each_coarse_step_are_an_exact_fine_plan(pro10_four):

@@ -19,6 +19,7 @@ from planner.refiner.polish import (
     polish,
     polish_plan,
 )
+from tests.cases import TEST_DATA
 
 from .scenarios import rest_to_rest
 
@@ -197,3 +198,17 @@ def test_a_converged_swarm_plan_is_at_the_optimum_of_its_own_linearization(famil
     assert r.status == "converged" and r.metrics.feasible
     again = polish_plan(s, r.states, r.controls, rounds=2)
     assert again.fuel >= r.metrics.fuel * (1 - 1e-4)  # within 0.01 % of the local optimum
+
+
+def test_long_horizon_cwh_lp_plan_meets_its_goals_exactly():
+    """A stored linearization point of 50 PRO deputies over T=100 (the refiner's plan before its LP rounds, from
+    `sample_swarm("pro", 50, 0)`): the LP's plan reaches every goal to the LP's tolerance. With HiGHS's own
+    scaling its terminal rows missed by 1e-5 of the state scale, and `evaluate` rejected the "optimal" plan."""
+    s = sample_swarm("pro", 50, 0)
+    states = np.load(TEST_DATA / "lp-point-pro50.npz")["states"]
+    controls, status = linearized_lp(s, states, near_pairs(s, states, 1 + POLISH_BUFFER))
+    assert status == "Optimal"
+    plan = rollout(s, controls)
+    metrics = evaluate(s, *plan)
+    assert metrics.relative_violations.boundary <= 1e-9
+    assert metrics.relative_violations.collision <= 1e-6
