@@ -425,6 +425,27 @@ def table_time_limit() -> str:
     return _table(header, rows) + "\n" + _sources([_source(path, doc)]) + "\n"
 
 
+def _groups_cell(variant: dict[str, Any]) -> str:
+    """Median seconds, then feasible/runs, of one bench/groups.py variant."""
+    return f"{_g(variant['wall_s'])} ({variant['feasible']}/{variant['runs']})"
+
+
+def table_groups() -> str:
+    path = RESULTS / "groups.json"
+    doc = _load(path)
+    if not doc:
+        return _missing(path, "`python bench/groups.py`")
+    rows = [[f"{c['clusters']} x {c['n']}", str(c["agents"]), ", ".join(map(str, c["groups"])), _groups_cell(c["split"]),
+             _groups_cell(c["whole"]), f"{c['time_ratio_median']:.2f}", f"{c['fuel_ratio_median']:.4f}",
+             ", ".join(c["split"]["statuses"]), ", ".join(c["whole"]["statuses"])] for c in doc["cases"]]
+    header = ["clusters x agents", "N", "groups found", "split: s, median (feasible/runs)",
+              "whole: s, median (feasible/runs)", "time split / whole", "fuel split / whole", "statuses split",
+              "statuses whole"]
+    note = (f"Cold starts, {doc['seeds']} seeds; the ratios are medians of the per-instance ratios, the two runs of "
+            "an instance next to each other.\n\n")
+    return _table(header, rows) + "\n" + note + _sources([_source(path, doc)]) + "\n"
+
+
 def _bench_module(name: str):
     """The module bench/<name>.py, loaded by path: bench/ is no package, and the tests load this file by path."""
     spec = importlib.util.spec_from_file_location(f"bench_{name}", Path(__file__).with_name(f"{name}.py"))
@@ -468,6 +489,7 @@ TABLES: dict[str, Callable[[], str]] = {
     "soak": table_soak,
     "scale": table_scale,
     "time-limit": table_time_limit,
+    "groups": table_groups,
     **{name: _learned_table(*spec) for name, spec in LEARNED_TABLES.items()},
 }
 
@@ -475,7 +497,8 @@ TABLES: dict[str, Callable[[], str]] = {
 REQUIRED = {
     "README.md": ("headline",),
     "docs/benchmarks.md": ("solver", "hybrid", "service-latency", "service-breakdown", "service-throughput",
-                           "datagen", "loadtest", "container", "soak", "scale", "time-limit", *LEARNED_TABLES),
+                           "datagen", "loadtest", "container", "soak", "scale", "time-limit", "groups",
+                           *LEARNED_TABLES),
 }
 
 

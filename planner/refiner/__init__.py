@@ -12,6 +12,8 @@ motion when the centres nearly coincide). A half-space is an inner approximation
 subproblem solution with zero slack is feasible for the true problem. The slacks are exact penalties (weight
 M), so an infeasible linearization still yields a step.
 
+`groups` first splits a swarm into independent groups (reachable tubes that never meet), each refined apart.
+
 Phases, one module each:
 - `start`: the cold start (the straight line; the minimum-energy transfer for one agent without obstacles);
   a warm start's vertex, certified, is returned with no QP, and a clear start goes straight to the final
@@ -19,7 +21,11 @@ Phases, one module each:
   warm start, the better of its own coarse plan and the cold one), else the collision-free optimum.
 - `loop`: the SCP loop at a loose OSQP tolerance, with proximal terms and a trust region.
 - `final`: hard constraints, proximal-point solves at a tighter tolerance with polishing, vertex candidates,
-  and the choice of the plan to return: feasible with least fuel, else least violation.
+  and the choice of the plan to return: feasible with least fuel, else least violation; swarms finish by the
+  exact LP rounds of `polish` (HiGHS).
+- `sequential`: a fast feasible plan for large cold double-integrator swarms (agents planned one at a time by
+  small exact LPs, conflicts repaired in blocks), the first plan of a time-limited run and, for the largest
+  swarms, the start of the LP rounds in place of the SCP loop.
 
 The pieces they share: `settings` (grouped, each default with its reason), `result` (status, records,
 candidates, the result), `problem` (everything fixed per scenario), `layout` (the decision vector and the

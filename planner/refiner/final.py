@@ -19,6 +19,7 @@ import numpy as np
 
 from planner.refiner.polish import polish_plan
 from planner.refiner.result import Candidate, IterationRecord
+from planner.refiner.sequential import BLOCKS_ABOVE, improve_in_blocks
 from planner.refiner.state import RunState
 
 POLISH_BELOW = 1e-3  # polish only solves tighter than this: a loose first convex solve only shows the support
@@ -132,15 +133,19 @@ def _wider_margin_solve(state: RunState, candidates: list[Candidate]) -> None:
 
 
 def _lp_rounds(state: RunState, z: np.ndarray) -> list[Candidate]:
-    """The loop's finished plan, then the plans of `polish_plan` from it: the fuel LP linearized at the plan and
-    solved exactly (HiGHS), relinearized until the fuel settles. Each LP's solution is feasible by
-    construction, and the last one is a KKT point of the problem. Empty when no feasible plan came of it."""
+    """`polish_rounds` from the loop's finished plan of z. Under a time limit the rounds must end by the deadline
+    (the grace is for finishing the answer); the first LP costs a few of the QP's factorizations."""
+    return polish_rounds(state, state.candidate(z), LP_PER_FACTORIZATION * state.qp.refactor_s)
+
+
+def polish_rounds(state: RunState, start: Candidate, first_round_s: float = 0.0) -> list[Candidate]:
+    """The plan start, then the plan of `polish_plan` from it: the fuel LP linearized at the plan and solved
+    exactly (HiGHS), relinearized until the fuel settles. Each LP's solution is feasible by construction, and
+    the last one is a KKT point of the problem. Empty when no feasible plan came of it. first_round_s: an
+    estimate of the first LP's time (no round starts that would end past the deadline)."""
     p = state.problem
-    start = state.candidate(z)
-    # Under a time limit the rounds must end by the deadline (the grace is for finishing the answer); the first
-    # LP costs a few factorizations.
     result = polish_plan(p.scenario, start.states, start.controls, deadline=state.deadline,
-                         first_round_s=LP_PER_FACTORIZATION * state.qp.refactor_s)
+                         first_round_s=first_round_s)
     if result.cut or state.past_deadline():
         state.late = True  # the rounds stopped at the deadline
     state.history.append(IterationRecord(len(state.history) + 1, result.fuel, 0.0, float("nan"), 0,
@@ -149,3 +154,17 @@ def _lp_rounds(state: RunState, z: np.ndarray) -> list[Candidate]:
     if result.states is not None:
         candidates.append(state.offer(Candidate.of(p.scenario, result.states, result.controls)))
     return candidates if any(c.feasible for c in candidates) else []
+
+
+def sequential_finish(state: RunState, plan: Candidate) -> list[Candidate]:
+    """The sequential plan, improved: for swarms larger than BLOCKS_ABOVE block sweeps (`improve_in_blocks`: small
+    exact LPs, each keeping the plan feasible), then the exact LP rounds over all agents, all within the time
+    limit. Returns the candidates (the plan first)."""
+    p = state.problem
+    if p.scenario.n_agents <= BLOCKS_ABOVE:
+        return [plan, *(polish_rounds(state, plan) or [plan])]
+    swept = improve_in_blocks(p.scenario, plan.controls, state.past_deadline)
+    state.history.append(IterationRecord(len(state.history) + 1, swept.metrics.fuel, 0.0, float("nan"), 0,
+                                         f"block sweeps: {swept.sweeps} ({swept.lps} LPs)"))
+    start = state.offer(Candidate(swept.states, swept.controls, swept.metrics)) if swept.metrics.feasible else plan
+    return [plan, *(polish_rounds(state, start) or [start])]

@@ -137,12 +137,23 @@ def normals(problem: Problem, pattern: Pattern, z: np.ndarray) -> tuple[np.ndarr
             diff = pos[i, t] - problem.obs_c[j]
             motion = s.goals[i, :dim] - s.starts[i, :dim]
         need = problem.d_agent if kind == "pair" else problem.d_obs[j]
-        deep = np.linalg.norm(diff, axis=1) < problem.settings.pattern.deep_fraction * need
-        if deep.any():
-            m = motion[deep] / np.maximum(np.linalg.norm(motion[deep], axis=1, keepdims=True), TINY)
-            across = diff[deep] - np.einsum("kd,kd->k", diff[deep], m)[:, None] * m
-            flat = np.linalg.norm(across, axis=1) < HEAD_ON
-            across[flat] = perpendicular(motion[deep][flat])
-            diff[deep] = across
-        out.append(diff / np.linalg.norm(diff, axis=1, keepdims=True))
+        out.append(offset_normals(diff, motion, need, problem.settings.pattern.deep_fraction, HEAD_ON))
     return out[0], out[1]
+
+
+def offset_normals(diff: np.ndarray, motion: np.ndarray, need: np.ndarray | float, deep_fraction: float,
+                   head_on: float) -> np.ndarray:
+    """Unit normals (K, dim) for keep-out half-spaces of centre offsets diff (K, dim) (p_i - p_j, or p_i - c_m)
+    with relative motions motion (K, dim) and required distances need: along the offset, except where the
+    centres are closer than deep_fraction * need (a deep crossing), where the offset across the relative motion
+    is taken instead, so that every step of a crossing is pushed to the same side (`normals`). head_on: an
+    offset across the motion shorter than this is none, and any perpendicular of the motion serves."""
+    diff = np.array(diff, dtype=float)
+    deep = np.linalg.norm(diff, axis=1) < deep_fraction * np.broadcast_to(need, len(diff))
+    if deep.any():
+        m = motion[deep] / np.maximum(np.linalg.norm(motion[deep], axis=1, keepdims=True), TINY)
+        across = diff[deep] - np.einsum("kd,kd->k", diff[deep], m)[:, None] * m
+        flat = np.linalg.norm(across, axis=1) < head_on
+        across[flat] = perpendicular(motion[deep][flat])
+        diff[deep] = across
+    return diff / np.linalg.norm(diff, axis=1, keepdims=True)

@@ -8,13 +8,20 @@ from functools import partial
 
 import numpy as np
 
-from planner.refiner.final import best_candidate, final_phase
+from planner.refiner.final import best_candidate, final_phase, sequential_finish
 from planner.refiner.loop import scp_loop
 from planner.refiner.pattern import initial_pattern
 from planner.refiner.problem import Problem
 from planner.refiner.result import Candidate, RefineResult, SolverStatus
 from planner.refiner.settings import RefinerSettings
-from planner.refiner.start import check_start, first_iterate, initial_plan
+from planner.refiner.start import (
+    SCP_PER_SEQUENTIAL,
+    check_start,
+    first_iterate,
+    initial_plan,
+    sequential_mode,
+    sequential_start,
+)
 from planner.refiner.state import FeasibleCallback, RunState, StopCheck
 from planner.scenario import Scenario
 
@@ -38,7 +45,19 @@ def refine(
     should_stop: asked where the time limit is checked (between solves); when it answers True the run stops
     as at its time limit (status time_limit, the best plan so far). A caller's cooperative cancel.
     on_feasible: called once with the run's first feasible plan (states, controls, metrics), as soon as it is
-    found; its time is `timings["first_feasible_s"]`."""
+    found; its time is `timings["first_feasible_s"]`.
+
+    A swarm whose agents fall into independent groups (`planner.refiner.groups`: reachable tubes that never
+    meet) is refined group by group and the plans merged (`refine_groups`), unless `settings.start.split_groups`
+    is off; a swarm of one group is refined as a whole."""
+    from planner.refiner.groups import refine_groups, unsplit
+
+    settings = settings or RefinerSettings()
+    if settings.start.split_groups:
+        settings = unsplit(settings)  # the groups' runs and every coarse stage split no further
+        grouped = refine_groups(scenario, states, controls, settings, refine, should_stop, on_feasible)
+        if grouped is not None:
+            return grouped
     return _run(Problem.of(scenario, settings), states, controls, should_stop, on_feasible)
 
 
@@ -57,6 +76,18 @@ def _run(problem: Problem, states: np.ndarray | None, controls: np.ndarray | Non
             return _result(state, SolverStatus.CONVERGED, check.message, [check.certified], t_start, 0.0, 0.0, warm)
         clear = check.clear
     final_only = clear is not None and cfg.start.clear_start_final
+    sequential = sequential_mode(problem, warm, state.watched)
+    if sequential is not None:
+        t_plan = time.perf_counter()
+        fallback = sequential_start(state, z)
+        # The SCP loop takes several times the sequential plan's time: where the time left is too short for it,
+        # the LP rounds improve that plan instead.
+        if fallback is not None and fallback.feasible and (
+                sequential == "only" or not state.fits(SCP_PER_SEQUENTIAL * (time.perf_counter() - t_plan))):
+            candidates = sequential_finish(state, fallback)
+            status = SolverStatus.TIME_LIMIT if state.late else SolverStatus.CONVERGED
+            message = state.stop_message() if state.late else "sequential plan and exact LP rounds"
+            return _result(state, status, message, candidates, t_start, time.perf_counter() - t_start, 0.0, warm)
     if final_only:
         z = problem.to_z(clear.states, clear.controls)
     elif not problem.convex:

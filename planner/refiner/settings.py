@@ -17,6 +17,14 @@ class StartSettings:
     coarse_factor: int = 5  # long horizons start from the plan on a grid this many times coarser ...
     coarse_min_steps: int = 10  # ... when that grid still has this many steps (fewer say little about the fine plan)
     coarse_portfolio: bool = True  # a warm start also solves the cold coarse problem: a guess can lead to a worse optimum
+    # A cold double-integrator swarm of at least this many agents under a time limit (or watched) first builds the
+    # sequential plan (`planner.refiner.sequential`): feasible within seconds, the run's answer if the SCP loop
+    # has none by the deadline. Its fuel is well above the loop's, so unwatched runs skip it.
+    sequential_first: int = 50
+    # ... and from this many agents on, the run is that plan improved by the exact LP rounds, without the SCP
+    # loop, whose setups and ADMM solves there take minutes.
+    sequential_only: int = 300
+    split_groups: bool = True  # agents whose reachable tubes never meet are refined apart: smaller, independent problems
 
 
 @dataclass(frozen=True)

@@ -7,6 +7,10 @@ plan is merely clear goes straight to the final phase: linearized at a clear pla
 it, so every final solve is feasible without a trust region. Otherwise the first linearization point is
 improved: for long horizons by the plan on a coarser grid, else, for a cold start, by the collision-free
 optimum.
+
+A large cold double-integrator swarm can also begin with the sequential plan (`planner.refiner.sequential`):
+feasible within seconds but with more fuel. Under a time limit it is built first, as the answer should the SCP
+loop have none by the deadline; for the largest swarms it replaces the SCP loop (`sequential_mode`).
 """
 
 from __future__ import annotations
@@ -21,10 +25,14 @@ from planner.refiner.finish import rollout
 from planner.refiner.pattern import Pattern
 from planner.refiner.problem import Problem
 from planner.refiner.result import Candidate, IterationRecord, RefineResult
+from planner.refiner.sequential import sequential_plan
 from planner.refiner.settings import RefinerSettings
 from planner.refiner.state import RunState
-from planner.scenario import Scenario
+from planner.scenario import CWH, Scenario
 
+# The SCP route of a swarm takes about this many times as long as its sequential plan (swarm-2d, N = 100 and 200):
+# with less time left after that plan, the LP rounds improve it instead.
+SCP_PER_SEQUENTIAL = 8
 COARSE_SHARE = 0.5  # of the time limit, for the coarse stage of a cold start: the fine solve needs the rest
 PORTFOLIO_SHARE = 0.25  # ... for each of a warm start's two coarse solves, together that half
 
@@ -138,3 +146,31 @@ def collision_free_optimum(state: RunState, z: np.ndarray) -> np.ndarray:
     if res.x is not None and np.all(np.isfinite(res.x)):
         return res.x[: state.problem.lay.n_core]
     return z
+
+
+def sequential_mode(problem: Problem, warm: bool, watched: bool) -> str | None:
+    """How a run uses the sequential plan (`planner.refiner.sequential`): "only" (that plan, then the LP rounds),
+    "first" (built first, as the fallback of the SCP loop) or None. Only cold double-integrator swarms: on CWH
+    orbits its plans cost many times the loop's fuel."""
+    s, cfg = problem.scenario, problem.settings.start
+    if warm or problem.convex or isinstance(s.dynamics, CWH) or s.n_agents < min(cfg.sequential_first,
+                                                                                    cfg.sequential_only):
+        return None
+    if s.n_agents >= cfg.sequential_only:
+        return "only"
+    return "first" if watched else None
+
+
+def sequential_start(state: RunState, z: np.ndarray) -> Candidate | None:
+    """The sequential plan from iterate z, offered as a candidate (for most runs their first feasible plan) and
+    recorded in the history; None when the run's deadline passed first (it may take the whole time limit: at
+    the sizes it serves, the SCP loop rarely has a feasible plan sooner)."""
+    p = state.problem
+    plan = sequential_plan(p.scenario, p.from_z(z)[1], state.past_deadline)
+    if plan is None:
+        return None
+    state.history.append(IterationRecord(0, plan.metrics.fuel, float("nan"), float("nan"), 0,
+                                         f"sequential plan: {plan.lps} LPs, {plan.priority_conflicts} agents in "
+                                         f"conflict after the priority pass, {plan.sweeps} repair sweeps, "
+                                         f"{'feasible' if plan.metrics.feasible else 'infeasible'}"))
+    return state.offer(Candidate(plan.states, plan.controls, plan.metrics))
