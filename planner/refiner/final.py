@@ -144,10 +144,11 @@ def polish_rounds(state: RunState, start: Candidate, first_round_s: float = 0.0)
     the last one is a KKT point of the problem. Empty when no feasible plan came of it. first_round_s: an
     estimate of the first LP's time (no round starts that would end past the deadline)."""
     p = state.problem
-    result = polish_plan(p.scenario, start.states, start.controls, deadline=state.deadline,
-                         first_round_s=first_round_s)
+    result = polish_plan(p.scenario, start.states, start.controls, rounds=p.settings.final.lp_rounds,
+                         deadline=state.deadline, first_round_s=first_round_s)
     if result.cut or state.past_deadline():
         state.late = True  # the rounds stopped at the deadline
+    state.unsettled = state.unsettled or result.capped
     state.history.append(IterationRecord(len(state.history) + 1, result.fuel, 0.0, float("nan"), 0,
                                          f"exact LP rounds: {result.rounds} ({result.status})"))
     candidates = [start]

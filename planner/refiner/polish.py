@@ -39,7 +39,7 @@ HALF_SPACE_MARGIN = 1e-8  # relative margin on each required distance: HiGHS's f
 COINCIDENT = 1e-6  # centres closer than this times d have no meaningful direction: no normal, polish declines
 FUEL_DECREASE = 1e-9  # a round must lower the fuel by at least this (relative) to replace the plan
 SETTLED = 1e-5  # a round that lowered the fuel by less than this (relative) is the last: the next gains less still
-ROUNDS = 50  # linearizations at most: small plans settle in a few, crowded swarms in tens (each warm round is cheap)
+ROUNDS = 50  # linearizations at most by default (the refiner passes `FinalSettings.lp_rounds`): crowded swarms take tens
 CUT_ROUNDS = 10  # pairs outside the buffer that come closer than d: their rows join, this many times at most (warm, cheap)
 HIGHS_OPTIONS = {
     "output_flag": False,  # silent: the library never writes to stdout
@@ -82,7 +82,8 @@ class PolishResult:
     (constraint generation included); rows: half-spaces of the last LP; status: "polished", "optimal" (the
     first LP found no better plan), "coincident" (a near pair's centres coincide), "time_limit" (the deadline
     passed before the first LP), or the reason an LP failed;
-    metrics: of the returned plan, or of the given one when None."""
+    metrics: of the returned plan, or of the given one when None; cut: the deadline stopped the rounds; capped:
+    the last of `rounds` rounds still lowered the fuel by more than SETTLED (not yet a KKT point)."""
 
     states: np.ndarray | None
     controls: np.ndarray | None
@@ -94,6 +95,7 @@ class PolishResult:
     status: str
     metrics: Metrics
     cut: bool = False  # the deadline stopped the rounds before the fuel settled
+    capped: bool = False  # the rounds ran out (`rounds` of them) with the fuel still falling by more than SETTLED
 
     @property
     def reduction(self) -> float:
@@ -298,6 +300,7 @@ def polish_plan(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *,
     status = "optimal"
     round_s = first_round_s
     cut = False
+    capped = False
     for _ in range(rounds):
         t_round = time.perf_counter()
         if deadline is not None and t_round + round_s > deadline:
@@ -306,6 +309,7 @@ def polish_plan(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *,
         new_states, new_controls, n_solves, rows, lp_status = _polish_round(lp, base, buffer, margin)
         solves += n_solves
         round_s = time.perf_counter() - t_round
+        capped = False  # unless this round lowers the fuel by more than SETTLED and is the last
         if new_states is None:
             status = status if done else lp_status
             break
@@ -321,8 +325,9 @@ def polish_plan(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *,
         done, status = done + 1, "polished"
         if settled:
             break
+        capped = True
     plan = best or (None, None)
-    return PolishResult(*plan, given.fuel, best_metrics.fuel, done, solves, rows, status, best_metrics, cut)
+    return PolishResult(*plan, given.fuel, best_metrics.fuel, done, solves, rows, status, best_metrics, cut, capped)
 
 
 def polish(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *, rounds: int = ROUNDS,

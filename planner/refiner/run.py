@@ -85,8 +85,7 @@ def _run(problem: Problem, states: np.ndarray | None, controls: np.ndarray | Non
         if fallback is not None and fallback.feasible and (
                 sequential == "only" or not state.fits(SCP_PER_SEQUENTIAL * (time.perf_counter() - t_plan))):
             candidates = sequential_finish(state, fallback)
-            status = SolverStatus.TIME_LIMIT if state.late else SolverStatus.CONVERGED
-            message = state.stop_message() if state.late else "sequential plan and exact LP rounds"
+            status, message = _settled(state, SolverStatus.CONVERGED, "sequential plan and exact LP rounds")
             return _result(state, status, message, candidates, t_start, time.perf_counter() - t_start, 0.0, warm)
     if final_only:
         z = problem.to_z(clear.states, clear.controls)
@@ -104,10 +103,22 @@ def _run(problem: Problem, states: np.ndarray | None, controls: np.ndarray | Non
     else:
         status, message, z = scp_loop(state, z)
     candidates = final_phase(state, z, warm) if status != SolverStatus.ERROR else [state.candidate(z)]
-    if state.late and status == SolverStatus.CONVERGED:
-        status, message = SolverStatus.TIME_LIMIT, f"final phase {state.stop_message()}"
+    status, message = _settled(state, status, message, prefix="final phase ")
     t_solve = time.perf_counter() - t_start - t_setup
     return _result(state, status, message, candidates, t_start, t_setup, t_solve, warm)
+
+
+def _settled(state: RunState, status: SolverStatus, message: str, prefix: str = "") -> tuple[SolverStatus, str]:
+    """A converged run's status and message as its final work left them: time_limit when it stopped at the
+    deadline, max_iterations when the exact LP rounds ran out before the fuel settled."""
+    if status != SolverStatus.CONVERGED:
+        return status, message
+    if state.late:
+        return SolverStatus.TIME_LIMIT, prefix + state.stop_message()
+    if state.unsettled:
+        rounds = state.problem.settings.final.lp_rounds
+        return SolverStatus.MAX_ITERATIONS, f"the exact LP rounds ran out ({rounds}) before the fuel settled"
+    return status, message
 
 
 def _result(state: RunState, status: SolverStatus, message: str, candidates: list[Candidate], t_start: float,

@@ -65,6 +65,7 @@ class FinalSettings:
     # exactly feasible and the rounds reach the local optimum with less fuel, sooner; one agent's final phase
     # ends at a certified vertex, which is cheaper than an LP.
     lp_above: int = 1
+    lp_rounds: int = 50  # exact LP rounds at most: small swarms settle in a few, crowded ones in tens
 
 
 @dataclass(frozen=True)

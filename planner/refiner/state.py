@@ -53,6 +53,7 @@ class RunState:
     first_feasible_s: float | None = None
     best: Candidate | None = None
     candidate_s: float = 0.0  # how long finishing the last candidate took
+    unsettled: bool = False  # the exact LP rounds ran out with the fuel still falling: not yet a local optimum
 
     @classmethod
     def begin(cls, problem: Problem, t_start: float, should_stop: StopCheck | None = None,

@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-from planner import RefinerSettings, evaluate, refine, sample, sample_swarm
+from planner import RefinerSettings, SolverStatus, evaluate, refine, sample, sample_swarm
 from planner.dynamics import horizon_maps
 from planner.metrics import state_scale
 from planner.refiner import FinalSettings, rollout
@@ -212,3 +212,19 @@ def test_long_horizon_cwh_lp_plan_meets_its_goals_exactly():
     metrics = evaluate(s, *plan)
     assert metrics.relative_violations.boundary <= 1e-9
     assert metrics.relative_violations.collision <= 1e-6
+
+
+def test_rounds_that_run_out_while_the_fuel_still_falls_say_so(refined_di2d10):
+    s, states, controls = refined_di2d10
+    one = polish_plan(s, states, controls, rounds=1)
+    assert one.rounds == 1 and one.reduction > 1e-5 and one.capped  # not yet a KKT point
+    settled = polish_plan(s, states, controls)
+    assert settled.rounds < 50 and not settled.capped
+
+
+def test_a_refinement_whose_lp_rounds_run_out_is_not_called_converged():
+    s = sample("di2d-10", 1)
+    assert refine(s).status == SolverStatus.CONVERGED
+    r = refine(s, settings=RefinerSettings(final=FinalSettings(lp_rounds=1)))
+    assert r.status == SolverStatus.MAX_ITERATIONS and "ran out (1)" in r.message
+    assert r.metrics.feasible
