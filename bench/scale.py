@@ -43,7 +43,8 @@ NO_LIMIT = 10**9  # validation limits for the child: the benchmark decides the s
 
 def child(path: str, limit: float | None, watch: bool) -> None:
     """Refine the scenario in `path` cold (with time limit `limit`; watch: with an `on_feasible` callback, which
-    makes the refiner finish near-feasible loop iterates) and print one JSON line about it."""
+    makes the refiner finish near-feasible loop iterates, stopping at the first feasible plan) and print one JSON
+    line about it."""
     import inspect
     import resource
 
@@ -58,7 +59,9 @@ def child(path: str, limit: float | None, watch: bool) -> None:
     t0 = time.perf_counter()
     kwargs = {}
     if watch and "on_feasible" in inspect.signature(refine).parameters:
+        # A watched run times its first feasible plan and stops there: the rest is the unwatched run's business.
         kwargs["on_feasible"] = lambda *_: first.append(time.perf_counter() - t0) if not first else None
+        kwargs["should_stop"] = lambda: bool(first)
     result = refine(scenario, settings=RefinerSettings(time_limit_s=limit), **kwargs)
     wall = time.perf_counter() - t0
     metrics = evaluate(scenario, result.states, result.controls)

@@ -19,6 +19,7 @@ import argparse
 import importlib.util
 import json
 import re
+import statistics
 import sys
 from collections.abc import Callable
 from datetime import UTC, datetime
@@ -417,11 +418,13 @@ def table_time_limit() -> str:
     rows = []
     for row in doc["time_limit"]:
         owed = f"{row['owed_and_feasible']}/{row['owed_feasible']}" if row["owed_feasible"] else "–"
+        first = [r["unlimited_first_feasible_s"] for r in row["runs"] if r.get("unlimited_first_feasible_s")]
         rows.append([row["family"], str(row["n_agents"]), _g(row["limit_s"]), _g(row["promise_s"]),
                      _g(row["max_wall_s"]) if row["max_wall_s"] is not None else "–",
-                     f"{row['within_promise']}/{len(row['runs'])}", f"{row['feasible']}/{len(row['runs'])}", owed])
+                     f"{row['within_promise']}/{len(row['runs'])}", f"{row['feasible']}/{len(row['runs'])}",
+                     _g(statistics.median(first)) if first else "–", owed])
     header = ["family", "N", "limit s", "promise s", "slowest return s", "within promise", "feasible",
-              "feasible where owed (limit > 4x first feasible)"]
+              "first feasible s (no limit, median)", "feasible where owed (limit > 4x first feasible)"]
     return _table(header, rows) + "\n" + _sources([_source(path, doc)]) + "\n"
 
 

@@ -159,8 +159,8 @@ def polish_rounds(state: RunState, start: Candidate, first_round_s: float = 0.0)
 
 def sequential_finish(state: RunState, plan: Candidate) -> list[Candidate]:
     """The sequential plan, improved: for swarms larger than BLOCKS_ABOVE block sweeps (`improve_in_blocks`: small
-    exact LPs, each keeping the plan feasible), then the exact LP rounds over all agents, all within the time
-    limit. Returns the candidates (the plan first)."""
+    exact LPs, each keeping the plan feasible), then the exact LP rounds over all agents (up to
+    `final.lp_max_agents`), all within the time limit. Returns the candidates (the plan first)."""
     p = state.problem
     if p.scenario.n_agents <= BLOCKS_ABOVE:
         return [plan, *(polish_rounds(state, plan) or [plan])]
@@ -168,4 +168,7 @@ def sequential_finish(state: RunState, plan: Candidate) -> list[Candidate]:
     state.history.append(IterationRecord(len(state.history) + 1, swept.metrics.fuel, 0.0, float("nan"), 0,
                                          f"block sweeps: {swept.sweeps} ({swept.lps} LPs)"))
     start = state.offer(Candidate(swept.states, swept.controls, swept.metrics)) if swept.metrics.feasible else plan
+    if p.scenario.n_agents > p.settings.final.lp_max_agents:
+        state.unpolished = True
+        return [plan, start]
     return [plan, *(polish_rounds(state, start) or [start])]

@@ -191,13 +191,11 @@ def refine_groups(
     """The swarm refined group by group (`groups`), each group as its own scenario from its part of the start
     (states (N, T+1, nx), controls (N, T, nu), or None), merged; None when the swarm is one group.
 
-    A time limit is shared: each group gets the time left when it begins, times its share of the agents of the
-    groups still to come (the last gets all that is left), so the call keeps the promise of the limit
-    (`planner.refiner.state.GRACE_SHARE`): a group ends by the call's deadline plus its own grace. `should_stop` goes to every group. `on_feasible` is called
-    once, with the merged plan, when the last group finds its first feasible plan and every earlier group
-    (done by then) returned a feasible one. The result: the plans in the agents' order, metrics of the merged
-    plan, the worst group's status, counts summed, histories concatenated, setup and solve times summed and
-    total_s the wall time."""
+    A time limit is shared: each group gets the time left times its share of the agents still to come, so it
+    ends by the call's deadline plus its own grace (the promise holds). `should_stop` goes to every group.
+    `on_feasible` is called once, with the merged plan, when the last group finds its first feasible plan and
+    every earlier group returned a feasible one. The result: plans in the agents' order, the merged plan's
+    metrics, the worst status, counts, histories and times summed (total_s the wall time)."""
     t_start = time.perf_counter()
     parts = groups(scenario)
     if len(parts) == 1:
@@ -218,8 +216,7 @@ def refine_groups(
         cfg = settings
         if limit is not None:  # the time left, shared by the groups still to come in proportion to their agents
             left = max(limit - (time.perf_counter() - t_start), 0.0)
-            share = len(agents) / sum(len(rest) for rest in parts[k:])
-            cfg = replace(settings, time_limit_s=left * share)
+            cfg = replace(settings, time_limit_s=left * len(agents) / sum(len(rest) for rest in parts[k:]))
         watched = on_feasible is not None and k == len(parts) - 1 and all(r.metrics.feasible for r in results)
         results.append(
             refine(

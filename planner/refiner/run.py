@@ -115,6 +115,10 @@ def _settled(state: RunState, status: SolverStatus, message: str, prefix: str = 
         return status, message
     if state.late:
         return SolverStatus.TIME_LIMIT, prefix + state.stop_message()
+    if state.unpolished:
+        limit = state.problem.settings.final.lp_max_agents
+        return SolverStatus.MAX_ITERATIONS, (f"sequential plan and block sweeps; no exact LP rounds over more than "
+                                             f"{limit} agents (final.lp_max_agents)")
     if state.unsettled:
         rounds = state.problem.settings.final.lp_rounds
         return SolverStatus.MAX_ITERATIONS, f"the exact LP rounds ran out ({rounds}) before the fuel settled"

@@ -66,6 +66,9 @@ class FinalSettings:
     # ends at a certified vertex, which is cheaper than an LP.
     lp_above: int = 1
     lp_rounds: int = 50  # exact LP rounds at most: small swarms settle in a few, crowded ones in tens
+    # The LP rounds over all agents at once, from the sequential plan's block sweeps: above this many agents each
+    # round costs tens of seconds (15 s at 500 agents), so such a run ends after the sweeps, not converged.
+    lp_max_agents: int = 300
 
 
 @dataclass(frozen=True)

@@ -54,6 +54,7 @@ class RunState:
     best: Candidate | None = None
     candidate_s: float = 0.0  # how long finishing the last candidate took
     unsettled: bool = False  # the exact LP rounds ran out with the fuel still falling: not yet a local optimum
+    unpolished: bool = False  # too many agents for the LP rounds over all of them: the plan of the block sweeps
 
     @classmethod
     def begin(cls, problem: Problem, t_start: float, should_stop: StopCheck | None = None,

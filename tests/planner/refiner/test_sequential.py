@@ -9,7 +9,7 @@ import pytest
 
 from planner import RefinerSettings, evaluate, refine, sample, sample_swarm
 from planner.guesses import interpolation
-from planner.refiner import StartSettings
+from planner.refiner import FinalSettings, StartSettings
 from planner.refiner.polish import NearPairs, linearized_lp
 from planner.refiner.problem import Problem
 from planner.refiner.sequential import blocks, improve_in_blocks, sequential_plan
@@ -122,3 +122,13 @@ def test_blocks_partition_the_agents_into_neighbourhoods_of_bounded_size():
     assert max(len(p) for p in parts) <= 48
     # Bisection at medians: each block is a compact region, much smaller than the whole square.
     assert max(np.ptp(centres[p], axis=0).max() for p in parts) < 8
+
+
+def test_beyond_the_lp_rounds_size_a_swarm_ends_after_the_block_sweeps_not_converged():
+    s = sample_swarm("swarm-2d", 120, 3)
+    settings = RefinerSettings(start=replace(StartSettings(), sequential_only=100),
+                               final=replace(FinalSettings(), lp_max_agents=100))
+    r = refine(s, settings=settings)
+    assert r.status.value == "max_iterations" and "lp_max_agents" in r.message and r.osqp_iterations == 0
+    assert [h.osqp_status.split(":")[0] for h in r.history] == ["sequential plan", "block sweeps"]
+    assert r.metrics.feasible and r.metrics.fuel <= r.history[0].fuel
