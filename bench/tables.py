@@ -403,9 +403,11 @@ def table_scale() -> str:
                      _g(ours["peak_rss_mb"]) if ours["peak_rss_mb"] else "–", ", ".join(ours["statuses"])])
     header = ["family", "N", "s, median (feasible/runs)", "baseline s (feasible/runs)", "time / baseline",
               "fuel / baseline", "peak RSS MB", "statuses"]
+    seeds = (f"{doc.get('seeds')} seeds, from {', '.join(doc['large'])} agents on {doc.get('large_seeds')}"
+             if doc.get("large") else f"{doc.get('seeds')} seeds each")
     note = ("Paper rows: medians over their seeds, and the medians of the per-instance time and fuel ratios. "
-            f"Swarm rows: cold starts, medians over the seeds run (from {', '.join(doc.get('large') or ['–'])} agents "
-            f"on: {doc.get('large_seeds')} seed); a run past {_g(doc.get('timeout_s') or 0)} s is killed. Baseline: "
+            f"Swarm rows: cold starts, medians over the seeds run ({seeds}); a run past "
+            f"{_g(doc.get('timeout_s') or 0)} s is killed. {doc.get('note', '')} Baseline: "
             f"{doc.get('baseline_commit') or doc.get('baseline')}, each run next to ours.\n\n")
     return _table(header, rows) + "\n" + note + _sources([_source(path, doc)]) + "\n"
 

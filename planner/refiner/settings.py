@@ -21,9 +21,9 @@ class StartSettings:
     # sequential plan (`planner.refiner.sequential`): feasible within seconds, the run's answer if the SCP loop
     # has none by the deadline. Its fuel is well above the loop's, so unwatched runs skip it.
     sequential_first: int = 50
-    # ... and from this many agents on, the run is that plan improved by the exact LP rounds, without the SCP
-    # loop, whose setups and ADMM solves there take minutes.
-    sequential_only: int = 300
+    # ... and from this many agents on, the run is that plan improved without the SCP loop, whose setups and ADMM
+    # solves there take minutes (at 300 agents the SCP route still wins: less time and 4 % less fuel).
+    sequential_only: int = 400
     split_groups: bool = True  # agents whose reachable tubes never meet are refined apart: smaller, independent problems
 
 
