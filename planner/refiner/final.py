@@ -24,6 +24,7 @@ from planner.refiner.state import RunState
 
 POLISH_BELOW = 1e-3  # polish only solves tighter than this: a loose first convex solve only shows the support
 WIDE_MARGIN = 10  # the last repair solve's margin, in collision margins: room for ADMM's residuals
+LP_SCORE_S = 0.05  # room kept before the promise to roll out and score an LP round's plan (1000 agents: ~20 ms)
 LP_PER_FACTORIZATION = 3  # a run's first exact LP takes up to about this many of its QP factorizations
 
 
@@ -144,8 +145,10 @@ def polish_rounds(state: RunState, start: Candidate, first_round_s: float = 0.0)
     the last one is a KKT point of the problem. Empty when no feasible plan came of it. first_round_s: an
     estimate of the first LP's time (no round starts that would end past the deadline)."""
     p = state.problem
+    # An LP that outlasts its estimate is cut at the promise, less room to score its plan.
+    lp_deadline = None if state.promise is None else state.promise - 2 * state.candidate_s - LP_SCORE_S
     result = polish_plan(p.scenario, start.states, start.controls, rounds=p.settings.final.lp_rounds,
-                         deadline=state.deadline, first_round_s=first_round_s)
+                         deadline=state.deadline, first_round_s=first_round_s, lp_deadline=lp_deadline)
     if result.cut or state.past_deadline():
         state.late = True  # the rounds stopped at the deadline
     state.unsettled = state.unsettled or result.capped
@@ -168,7 +171,7 @@ def sequential_finish(state: RunState, plan: Candidate) -> list[Candidate]:
     state.history.append(IterationRecord(len(state.history) + 1, swept.metrics.fuel, 0.0, float("nan"), 0,
                                          f"block sweeps: {swept.sweeps} ({swept.lps} LPs)"))
     start = state.offer(Candidate(swept.states, swept.controls, swept.metrics)) if swept.metrics.feasible else plan
-    if p.scenario.n_agents > p.settings.final.lp_max_agents:
-        state.unpolished = True
+    if p.scenario.n_agents > p.settings.final.lp_max_agents and state.deadline is None:
+        state.unpolished = True  # no time limit to bound rounds of tens of seconds each
         return [plan, start]
     return [plan, *(polish_rounds(state, start) or [start])]

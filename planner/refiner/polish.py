@@ -54,6 +54,7 @@ HIGHS_OPTIONS = {
 IPM_MAX_CONTROLS = 60  # a cold LP of agents with at most this many controls each (short horizons, sparse rows) ...
 IPM_MIN_AGENTS = 50  # ... and at least this many agents goes to HiGHS's interior-point method with crossover, far
 #                      faster there than the dual simplex, which wins on long horizons' dense rows and warm starts
+LP_MIN_TIME_S = 1e-3  # an LP begun at its cut-off still gets this long (HiGHS needs a positive time limit)
 COLUMNWISE, MINIMIZE = 1, 1  # HiGHS's codes for a column-wise matrix and for minimization
 
 
@@ -186,6 +187,7 @@ class FuelLP:
         self.eq_rhs = ((s.goals - s.starts @ self.maps.a_t.T) / self.scale).ravel()
         self.n_cols = self.eq.shape[1]
         self._basis: tuple | None = None  # statuses of the columns, terminal rows and half-space rows; their keys, sorted
+        self.stop_at: float | None = None  # a `time.perf_counter()` reading: each solve is cut there (HiGHS's limit)
         self.iterations = 0  # simplex iterations of the last solve
 
     def solve(self, states: np.ndarray, pairs: NearPairs, margin: float = HALF_SPACE_MARGIN
@@ -212,6 +214,8 @@ class FuelLP:
                     a.indices.astype(np.int32), a.data, np.zeros(self.n_cols, dtype=np.int32))
         keys = _row_keys(s, pairs)
         self._warm_start(h, keys)
+        if self.stop_at is not None:
+            h.setOptionValue("time_limit", max(self.stop_at - time.perf_counter(), LP_MIN_TIME_S))
         h.run()
         status, self.iterations = h.getModelStatus(), int(h.getInfo().simplex_iteration_count)
         if status != _core.HighsModelStatus.kOptimal:
@@ -284,16 +288,18 @@ def _polish_round(lp: FuelLP, states: np.ndarray, buffer: float, margin: float
 
 def polish_plan(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *, rounds: int = ROUNDS,
                 buffer: float = POLISH_BUFFER, margin: float = HALF_SPACE_MARGIN, deadline: float | None = None,
-                first_round_s: float = 0.0) -> PolishResult:
+                first_round_s: float = 0.0, lp_deadline: float | None = None) -> PolishResult:
     """Polish the plan (states (N, T+1, nx), controls (N, T, nu)): linearize its half-spaces (pairs within
     (1 + buffer) d), solve that LP exactly, and repeat at the new plan up to `rounds` times while the fuel
     drops: a round that lowers it by less than FUEL_DECREASE is discarded, one that lowers it by less than
     SETTLED is the last. deadline: a `time.perf_counter()` reading by which the rounds must have ended: a round
     starts only when the last one's duration (first_round_s, an estimate, before the first) fits before it
-    (status "time_limit" when none did; an LP is not interrupted). A round's plan replaces the one before only
-    when it is feasible by `evaluate` and has less fuel (any feasible plan replaces an infeasible given one).
-    See `PolishResult`."""
+    (status "time_limit" when none did). lp_deadline: a reading at which a running LP is cut (HiGHS's own time
+    limit; the round then fails and the best plan so far stands); None: LPs run to the end. A round's plan
+    replaces the one before only when it is feasible by `evaluate` and has less fuel (any feasible plan
+    replaces an infeasible given one). See `PolishResult`."""
     lp = FuelLP(scenario)
+    lp.stop_at = lp_deadline
     given = evaluate(scenario, states, controls)
     best, best_metrics, base = None, given, states
     done = solves = rows = 0

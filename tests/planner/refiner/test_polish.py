@@ -8,6 +8,7 @@ import pytest
 
 from planner import RefinerSettings, SolverStatus, evaluate, refine, sample, sample_swarm
 from planner.dynamics import horizon_maps
+from planner.guesses import controls_from_states
 from planner.metrics import state_scale
 from planner.refiner import FinalSettings, rollout
 from planner.refiner.polish import (
@@ -228,3 +229,12 @@ def test_a_refinement_whose_lp_rounds_run_out_is_not_called_converged():
     r = refine(s, settings=RefinerSettings(final=FinalSettings(lp_rounds=1)))
     assert r.status == SolverStatus.MAX_ITERATIONS and "ran out (1)" in r.message
     assert r.metrics.feasible
+
+
+def test_an_lp_past_its_cut_off_is_stopped_and_the_given_plan_stands():
+    # The stored 50-deputy CWH point: an LP of seconds, cut at once by HiGHS's own time limit.
+    s = sample_swarm("pro", 50, 0)
+    states = np.load(TEST_DATA / "lp-point-pro50.npz")["states"]
+    result = polish_plan(s, states, controls_from_states(s, states), lp_deadline=time.perf_counter())
+    assert result.states is None and result.rounds == 0 and "time limit" in result.status.lower()
+    assert result.fuel == result.fuel_before
