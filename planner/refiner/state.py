@@ -118,7 +118,7 @@ class RunState:
         piece of work that cannot be interrupted)."""
         if self.stopped():
             return "stopped on request"
-        return f"stopped after {self.problem.settings.time_limit_s} s"
+        return f"stopped after {round(self.problem.settings.time_limit_s, 3)} s"  # a group's share has many digits
 
     def solve(self, until_promise: bool = False):
         """One OSQP solve (`QP.solve`), bounded by OSQP's own time_limit at the deadline (until_promise: at the
