@@ -167,7 +167,7 @@ def sequential_finish(state: RunState, plan: Candidate) -> list[Candidate]:
     p = state.problem
     if p.scenario.n_agents <= BLOCKS_ABOVE:
         return [plan, *(polish_rounds(state, plan) or [plan])]
-    swept = improve_in_blocks(p.scenario, plan.controls, state.past_deadline)
+    swept = improve_in_blocks(p.scenario, plan.controls, state.past_deadline, deadline=state.deadline)
     state.history.append(IterationRecord(len(state.history) + 1, swept.metrics.fuel, 0.0, float("nan"), 0,
                                          f"block sweeps: {swept.sweeps} ({swept.lps} LPs)"))
     start = state.offer(Candidate(swept.states, swept.controls, swept.metrics)) if swept.metrics.feasible else plan

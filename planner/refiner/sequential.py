@@ -32,7 +32,7 @@ from planner.dynamics import horizon_maps
 from planner.metrics import Metrics, evaluate, state_scale
 from planner.proximity import near_pairs
 from planner.refiner.pattern import HEAD_ON, offset_normals
-from planner.refiner.polish import COLUMNWISE, HIGHS_OPTIONS, MINIMIZE
+from planner.refiner.polish import COLUMNWISE, HIGHS_OPTIONS, LP_MIN_TIME_S, MINIMIZE
 from planner.refiner.state import StopCheck
 from planner.scenario import Scenario
 
@@ -74,7 +74,7 @@ class _Swarm:
     """The per-step position maps of one scenario and the plan being built. gam (T+1, dim, T*nu) and
     phi (T+1, dim, nx): p(t) = phi[t] x(0) + gam[t] u; u (N, T*nu) the controls; pos (N, T+1, dim)."""
 
-    def __init__(self, scenario: Scenario, controls: np.ndarray):
+    def __init__(self, scenario: Scenario, controls: np.ndarray, deadline: float | None = None):
         s = self.s = scenario
         self.maps = horizon_maps(s)
         self.scale = state_scale(s)
@@ -85,6 +85,7 @@ class _Swarm:
         self.u = controls.reshape(s.n_agents, -1).copy()
         self.pos = self.positions(self.u, np.arange(s.n_agents))
         self.lps = 0
+        self.deadline = deadline  # a `time.perf_counter()` reading at which a running LP is cut (HiGHS's limit)
 
     def positions(self, u: np.ndarray, agents: np.ndarray) -> np.ndarray:
         """(B, T+1, dim) positions of agents (B,) flying controls u (B, T*nu)."""
@@ -174,6 +175,8 @@ class _Swarm:
         h.passModel(n_cols, a.shape[0], a.nnz, COLUMNWISE, MINIMIZE, 0.0, cost, np.zeros(n_cols), upper_col, lower,
                     upper, a.indptr.astype(np.int32), a.indices.astype(np.int32), a.data,
                     np.zeros(n_cols, dtype=np.int32))
+        if self.deadline is not None:
+            h.setOptionValue("time_limit", max(self.deadline - time.perf_counter(), LP_MIN_TIME_S))
         h.run()
         self.lps += 1
         if h.getModelStatus() != _core.HighsModelStatus.kOptimal:
@@ -237,14 +240,16 @@ class _Swarm:
         return np.sort(np.argsort(gap, kind="stable")[:count])
 
 
-def sequential_plan(scenario: Scenario, controls: np.ndarray, should_stop: StopCheck | None = None) -> FastPlan | None:
+def sequential_plan(scenario: Scenario, controls: np.ndarray, should_stop: StopCheck | None = None,
+                    deadline: float | None = None) -> FastPlan | None:
     """A fast feasible plan (see the module's docstring) from controls (N, T, nu) (the cold start's), or None when
-    should_stop (asked between LPs) answered True first. The plan returned is infeasible (its metrics say so)
-    when conflicts were left after SWEEPS."""
+    should_stop (asked between LPs) answered True first. deadline: a `time.perf_counter()` reading at which a
+    running LP is cut. The plan returned is infeasible (its metrics say so) when conflicts were left after
+    SWEEPS."""
     t0 = time.perf_counter()
     s = scenario
     stop = should_stop or (lambda: False)
-    swarm = _Swarm(s, controls)
+    swarm = _Swarm(s, controls, deadline)
     active = np.zeros(s.n_agents, dtype=bool)
     conflicted = 0
     for k in range(s.n_agents):
@@ -315,16 +320,16 @@ def blocks(centres: np.ndarray, size: int, angle: float) -> list[np.ndarray]:
 
 
 def improve_in_blocks(scenario: Scenario, controls: np.ndarray, should_stop: StopCheck | None = None,
-                      size: int = BLOCK_AGENTS) -> BlockResult:
+                      size: int = BLOCK_AGENTS, deadline: float | None = None) -> BlockResult:
     """Block coordinate descent on a feasible plan's controls (N, T, nu): each block of neighbouring agents
     re-planned jointly by one exact LP (pairs inside the block two-sided, pairs with agents outside one-sided
     against their plans), keeping a block's new plan only when it is clear and uses less fuel; sweeps over a
     partition turned each time, until a sweep gains less than BLOCK_SETTLED or should_stop answers True. The
     fuel never rises and the plan stays feasible. Each LP is small, so a sweep costs about N / size of them,
-    where an LP over all agents at once costs far more on large swarms."""
+    where an LP over all agents at once costs far more on large swarms. deadline: as in `sequential_plan`."""
     s = scenario
     stop = should_stop or (lambda: False)
-    swarm = _Swarm(s, controls)
+    swarm = _Swarm(s, controls, deadline)
     fuel = np.abs(swarm.u).sum()
     sweeps, settled = 0, False
     for sweep in range(BLOCK_SWEEPS):

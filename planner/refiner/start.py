@@ -15,6 +15,7 @@ loop have none by the deadline; for the largest swarms it replaces the SCP loop 
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
@@ -94,8 +95,9 @@ def coarse_start(state: RunState, states: np.ndarray | None, share: float, refin
         return None
     # A copy keeps the cached starts, goals and obstacle centres, which do not depend on horizon or dt.
     coarse = s.model_copy(update={"horizon": s.horizon // f, "dt": s.dt * f})
-    limit = settings.time_limit_s  # the fine clock started before the coarse solve
-    coarse_settings = replace(settings, time_limit_s=None if limit is None else limit * share)
+    limit = settings.time_limit_s  # the fine clock started before the coarse solve: its share, at most what is left
+    left = None if state.deadline is None else max(state.deadline - time.perf_counter(), 0.0)
+    coarse_settings = replace(settings, time_limit_s=None if limit is None else min(limit * share, left))
     # itself coarse-started where its horizon allows
     result = refine(coarse, None if states is None else states[:, ::f], None, coarse_settings)
     state.coarse_setups += result.setups
@@ -166,7 +168,7 @@ def sequential_start(state: RunState, z: np.ndarray) -> Candidate | None:
     recorded in the history; None when the run's deadline passed first (it may take the whole time limit: at
     the sizes it serves, the SCP loop rarely has a feasible plan sooner)."""
     p = state.problem
-    plan = sequential_plan(p.scenario, p.from_z(z)[1], state.past_deadline)
+    plan = sequential_plan(p.scenario, p.from_z(z)[1], state.past_deadline, state.deadline)
     if plan is None:
         return None
     state.history.append(IterationRecord(0, plan.metrics.fuel, float("nan"), float("nan"), 0,

@@ -132,3 +132,16 @@ def test_beyond_the_lp_rounds_size_a_swarm_ends_after_the_block_sweeps_not_conve
     assert r.status.value == "max_iterations" and "lp_max_agents" in r.message and r.osqp_iterations == 0
     assert [h.osqp_status.split(":")[0] for h in r.history] == ["sequential plan", "block sweeps"]
     assert r.metrics.feasible and r.metrics.fuel <= r.history[0].fuel
+
+
+def test_a_long_horizon_swarm_under_a_short_limit_keeps_its_promise():
+    # 50 agents swapping across a circle over 60 steps: the sequential plan's block LPs take seconds here, and
+    # the coarse stage after it gets only the time that is left.
+    ang = 2 * np.pi * np.arange(50) / 50
+    s = rest_to_rest(*[((2 * np.cos(a), 2 * np.sin(a)), (-2 * np.cos(a), -2 * np.sin(a))) for a in ang],
+                     horizon=60, dt=0.5, u_max=0.1)
+    limit = 1.0
+    t0 = time.perf_counter()
+    r = refine(s, settings=RefinerSettings(time_limit_s=limit))
+    assert time.perf_counter() - t0 <= max(1.2 * limit, limit + 0.1) + 0.05
+    assert r.status.value == "time_limit"
