@@ -103,6 +103,18 @@ class HorizonMaps:
         """Stacked states x(0..T), (..., (T+1)*nx), from starts x0 (..., nx) and stacked controls u (..., T*nu)."""
         return x0 @ self.phi.T + u @ self.gamma.T
 
+    def control_rows(self, normals: np.ndarray, steps: np.ndarray) -> np.ndarray:
+        """(K, T*nu): the coefficients of the controls in n . p(t), for unit normals (K, dim) at steps (K,); p(t)
+        the position (the first dim state components) at step t."""
+        idx = steps[:, None] * self.a_t.shape[0] + np.arange(normals.shape[1])  # (K, dim) rows of the maps
+        return np.einsum("kd,kdc->kc", normals, self.gamma[idx])
+
+    def drift(self, normals: np.ndarray, steps: np.ndarray, x0: np.ndarray) -> np.ndarray:
+        """(K,): the start's share of n . p(t) (the free drift from x0, (K, nx)), for normals (K, dim) at steps
+        (K,): with `control_rows`, n . p(t) = control_rows @ u + drift."""
+        idx = steps[:, None] * self.a_t.shape[0] + np.arange(normals.shape[1])
+        return np.einsum("kd,kdc,kc->k", normals, self.phi[idx], x0)
+
     def min_energy(self, x0: np.ndarray, xt: np.ndarray) -> np.ndarray:
         """Stacked controls (..., T*nu) of the minimum-energy transfer from x0 to xT (..., nx): the least-squares
         controls that land exactly on xT (for a controllable system)."""

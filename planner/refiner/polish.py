@@ -141,7 +141,7 @@ def _half_spaces(scenario: Scenario, maps: HorizonMaps, states: np.ndarray, pair
     """The half-spaces of pairs, linearized at states (N, T+1, nx), as rows m u >= rhs of the stacked controls
     u (N*T*nu,) of every agent, in units of length: (m (K+L, N*T*nu) sparse, rhs (K+L,)); None when a pair's
     centres coincide."""
-    s, dim, nx, n_u = scenario, scenario.dim, scenario.nx, scenario.horizon * scenario.nu
+    s, dim, n_u = scenario, scenario.dim, scenario.horizon * scenario.nu
     blocks, rhs = [], []
     i, j, t = pairs.agents.T
     need = np.full(len(i), s.agent_separation)
@@ -152,15 +152,14 @@ def _half_spaces(scenario: Scenario, maps: HorizonMaps, states: np.ndarray, pair
         normal = _normals(states[a, t_, :dim] - other, d)
         if normal is None:
             return None
-        idx = t_[:, None] * nx + np.arange(dim)  # (K, dim): position rows of the rollout maps
-        w = np.einsum("kd,kdc->kc", normal, maps.gamma[idx])  # (K, T*nu): n . p(t) per control of the agent
-        free = np.einsum("kd,kdc,kc->k", normal, maps.phi[idx], s.starts[a])  # the start's share of n . p(t)
+        w = maps.control_rows(normal, t_)  # (K, T*nu): n . p(t) per control of the agent
+        free = maps.drift(normal, t_, s.starts[a])  # the start's share of n . p(t)
         row0 = sum(len(r) for r in rhs)
         rows = np.repeat(np.arange(len(a)) + row0, n_u)
         blocks.append((w.ravel(), rows, (a[:, None] * n_u + np.arange(n_u)).ravel()))
         if kind == "agents":
             blocks.append((-w.ravel(), rows, (j[:, None] * n_u + np.arange(n_u)).ravel()))
-            free = free - np.einsum("kd,kdc,kc->k", normal, maps.phi[idx], s.starts[j])
+            free = free - maps.drift(normal, t_, s.starts[j])
             rhs.append(d * (1 + margin) - free)
         else:
             rhs.append(d * (1 + margin) + np.einsum("kd,kd->k", normal, other) - free)

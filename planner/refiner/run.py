@@ -9,6 +9,7 @@ from functools import partial
 import numpy as np
 
 from planner.refiner.final import best_candidate, final_phase, sequential_finish
+from planner.refiner.groups import refine_groups, unsplit
 from planner.refiner.loop import scp_loop
 from planner.refiner.pattern import initial_pattern
 from planner.refiner.problem import Problem
@@ -50,8 +51,6 @@ def refine(
     A swarm whose agents fall into independent groups (`planner.refiner.groups`: reachable tubes that never
     meet) is refined group by group and the plans merged (`refine_groups`), unless `settings.start.split_groups`
     is off; a swarm of one group is refined as a whole."""
-    from planner.refiner.groups import refine_groups, unsplit
-
     settings = settings or RefinerSettings()
     if settings.start.split_groups:
         settings = unsplit(settings)  # the groups' runs and every coarse stage split no further

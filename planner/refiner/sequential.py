@@ -71,8 +71,8 @@ class FastPlan:
 
 
 class _Swarm:
-    """The per-step position maps of one scenario and the plan being built. gam (T+1, dim, T*nu) and
-    phi (T+1, dim, nx): p(t) = phi[t] x(0) + gam[t] u; u (N, T*nu) the controls; pos (N, T+1, dim)."""
+    """One scenario's plan being built: u (N, T*nu) the controls, pos (N, T+1, dim) the positions; gam
+    (T+1, dim, T*nu) and phi (T+1, dim, nx) the position rows of the rollout maps, p(t) = phi[t] x(0) + gam[t] u."""
 
     def __init__(self, scenario: Scenario, controls: np.ndarray, deadline: float | None = None):
         s = self.s = scenario
@@ -137,10 +137,9 @@ class _Swarm:
         own = np.concatenate([i, oi])
         steps = np.concatenate([t, ot])
         normal = np.concatenate([n_pair, n_obs])
-        w = np.einsum("kd,kdc->kc", normal, self.gam[steps]) / length  # (K+L, T*nu)
-        free = np.einsum("kd,kdx,kx->k", normal, self.phi[steps], s.starts[own])
-        other = np.where(inside, np.einsum("kd,kdx,kx->k", n_pair, self.phi[t], s.starts[j]),
-                         np.einsum("kd,kd->k", n_pair, self.pos[j, t]))
+        w = self.maps.control_rows(normal, steps) / length  # (K+L, T*nu)
+        free = self.maps.drift(normal, steps, s.starts[own])
+        other = np.where(inside, self.maps.drift(n_pair, t, s.starts[j]), np.einsum("kd,kd->k", n_pair, self.pos[j, t]))
         need = np.concatenate([np.full(len(i), d), s.obstacle_separation[om]]) * (1 + MARGIN)
         rhs = (need + np.concatenate([other, np.einsum("kd,kd->k", n_obs, s.obstacle_centers[om])]) - free) / length
         n_rows = len(rhs)

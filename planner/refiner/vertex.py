@@ -68,7 +68,7 @@ class VertexSearch:
     def __init__(self, scenario: Scenario, settings: VertexSettings, deep_fraction: float, maps: HorizonMaps,
                  scale: np.ndarray, length: float):
         self.scenario, self.settings, self.deep_fraction, self.maps = scenario, settings, deep_fraction, maps
-        self.phi, self.gamma, self.length = maps.phi, maps.gamma, length
+        self.length = length
         self.g = maps.g / scale[:, None]  # (nx, T*nu): controls -> scaled x(T), the terminal rows
         self.rhs = (scenario.goals - scenario.starts @ maps.a_t.T) / scale  # (N, nx): their right-hand sides
         self.d_agent = scenario.agent_separation / length
@@ -167,15 +167,14 @@ class VertexSearch:
     def _tangent_rows(self, i: int, active: list, pos: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
         """Agent i's obstacle half-spaces n . (p(t) - c_m) >= need_m for the (m, t) in active, as rows of
         scaled controls: ((K, T*nu), (K,)); n is the unit normal at pos (T+1, dim)."""
-        s, nx, dim = self.scenario, self.scenario.nx, self.scenario.dim
+        s = self.scenario
         if not active:
             return np.zeros((0, s.horizon * s.nu)), np.zeros(0)
         m, t = np.array(active).T
         diff = pos[t] - s.obstacle_centers[m]
         normal = diff / np.linalg.norm(diff, axis=1, keepdims=True)  # (K, dim)
-        idx = t[:, None] * nx + np.arange(dim)  # (K, dim) rows of the rollout maps
-        rows = np.einsum("kd,kdc->kc", normal, self.gamma[idx])
-        free = np.einsum("kd,kdc,c->k", normal, self.phi[idx], s.starts[i])  # the start's share of n . p(t)
+        rows = self.maps.control_rows(normal, t)
+        free = self.maps.drift(normal, t, np.broadcast_to(s.starts[i], (len(t), s.nx)))  # the start's share
         need = s.obstacle_separation[m] * (1 + margin)
         rhs = need + np.einsum("kd,kd->k", normal, s.obstacle_centers[m]) - free
         return rows / self.length, rhs / self.length
