@@ -19,8 +19,9 @@ class StartSettings:
     coarse_portfolio: bool = True  # a warm start also solves the cold coarse problem: a guess can lead to a worse optimum
     # A cold double-integrator swarm of at least this many agents under a time limit (or watched) first builds the
     # sequential plan (`planner.refiner.sequential`): feasible within seconds, the run's answer if the SCP loop
-    # has none by the deadline. Its fuel is well above the loop's, so unwatched runs skip it.
-    sequential_first: int = 50
+    # has none by the deadline. Its fuel is well above the loop's, so unwatched runs skip it; below 100 agents
+    # the loop itself is feasible within about a second, and the plan's cost (half a cold run at 50) buys little.
+    sequential_first: int = 100
     # ... and from this many agents on, the run is that plan improved without the SCP loop, whose setups and ADMM
     # solves there take minutes (at 300 agents the SCP route still wins: less time and 4 % less fuel).
     sequential_only: int = 400

@@ -75,7 +75,7 @@ def test_only_cold_double_integrator_swarms_of_the_configured_size_take_it():
     assert sequential_mode(di, warm=True, watched=True) is None
     assert sequential_mode(pro, warm=False, watched=True) is None  # CWH: far more fuel than the loop's
     assert sequential_mode(Problem.of(sample("di2d-10", 0), with_start(sequential_only=10)), False, False) == "only"
-    assert sequential_mode(Problem.of(sample("di2d-10", 0)), warm=False, watched=True) is None  # 10 < 50
+    assert sequential_mode(Problem.of(sample("di2d-10", 0)), warm=False, watched=True) is None  # 10 < 100
 
 
 def test_a_watched_run_finds_its_first_feasible_plan_in_the_sequential_plan_and_then_improves_it():
