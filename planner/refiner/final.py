@@ -39,7 +39,7 @@ def final_phase(state: RunState, z: np.ndarray, warm: bool) -> list[Candidate]:
     `FinalSettings.lp_above` with collision rows finishes by exact LP rounds instead (`_lp_rounds`) when they
     give a feasible plan."""
     qp = state.qp
-    if qp.k_rows and state.problem.scenario.n_agents > state.problem.settings.final.lp_above:
+    if qp.k_rows and state.problem.exact_final:
         lp = _lp_rounds(state, z)
         if lp:
             return lp

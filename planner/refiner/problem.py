@@ -63,6 +63,11 @@ class Problem:
         return cls(scenario, settings, scaling, a_s, b_s, lay, maps, d_agent, d_obs, obs_c, d_min, core, vertices,
                    convex)
 
+    @property
+    def exact_final(self) -> bool:
+        """Whether collision rows end in exact LP rounds (`FinalSettings.lp_above`), not proximal ADMM solves."""
+        return self.scenario.n_agents > self.settings.final.lp_above
+
     def to_z(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
         """The core of z (no collision slacks) of the plan (states (N, T+1, nx), controls (N, T, nu))."""
         lay = self.lay

@@ -44,6 +44,10 @@ class LoopSettings:
     stall_iterations: int = 15  # a loop still running after this many iterations ...
     eps_stalled: float = 1e-4  # ... continues at this tolerance: ADMM jitter at eps keeps it from settling
     stuck_iterations: int = 3  # a loop that barely moved this many times in a row sits at a stationary point: stop
+    # Before exact LP rounds (which need no feasible start), a loop whose fuel changed by less than fuel_tol this
+    # many times in a row with slacks below settle_slack hands over: ADMM's jitter, not progress, keeps it going.
+    settle_iterations: int = 2
+    settle_slack: float = 3e-2  # ten times slack_tol: the LP's half-spaces, not the loop, remove overlaps this small
 
 
 @dataclass(frozen=True)

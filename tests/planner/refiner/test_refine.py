@@ -1,13 +1,15 @@
 """Refined plans: exactly feasible, unit-free, stable under warm starts, and reported as they are."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from planner import Scenario, SolverStatus, evaluate, load_scenario, refine, sample
+from planner import RefinerSettings, Scenario, SolverStatus, evaluate, load_scenario, refine, sample, sample_swarm
 from planner.guesses import interpolation
 from planner.reference import cvxpy_subproblem
+from planner.refiner import LoopSettings
 
 
 @pytest.mark.parametrize("family,seed", [("di2d-1", 0), ("di2d-1", 4), ("di2d-10", 0), ("pro-1", 1)])
@@ -99,6 +101,16 @@ def test_a_clear_start_goes_straight_to_the_final_phase():
     # The straight line crosses the obstacle: not clear, so the loop runs.
     line = refine(s, *interpolation(s))
     assert line.metrics.feasible and not all("final" in h.osqp_status for h in line.history)
+
+
+def test_a_loop_whose_fuel_settles_with_slacks_left_hands_over_to_the_lp_rounds():
+    s = sample_swarm("swarm-2d", 50, 1)  # its loop jitters at slacks of about 0.008, above slack_tol
+    settled = refine(s)
+    assert settled.message.startswith("SCP loop's fuel settled at slack")
+    assert settled.status == SolverStatus.CONVERGED and evaluate(s, settled.states, settled.controls).feasible
+    kept_going = refine(s, settings=RefinerSettings(loop=replace(LoopSettings(), settle_iterations=10**6)))
+    assert kept_going.iterations > settled.iterations  # without the rule the loop runs on
+    assert settled.metrics.fuel <= kept_going.metrics.fuel * 1.005
 
 
 def test_the_head_on_swap_steps_aside_and_is_feasible():
