@@ -53,9 +53,12 @@ HIGHS_OPTIONS = {
 }
 IPM_MAX_CONTROLS = 60  # a cold LP of agents with at most this many controls each (short horizons, sparse rows) ...
 IPM_MIN_AGENTS = 50  # ... and at least this many agents goes to HiGHS's interior-point method with crossover, far
-#                      faster there than the dual simplex, which wins on long horizons' dense rows and warm starts
+#                      faster there than the dual simplex, which wins on long horizons' dense rows
 LP_MIN_TIME_S = 1e-3  # an LP begun at its cut-off still gets this long (HiGHS needs a positive time limit)
 COLUMNWISE, MINIMIZE = 1, 1  # HiGHS's codes for a column-wise matrix and for minimization
+# HiGHS's primal simplex for warm starts: a relinearized LP moves every row, so the last basis is neither primal nor
+# dual feasible, and the primal simplex repairs it in far less time than the dual (bench/results/scale.json)
+PRIMAL_SIMPLEX = 4
 
 
 @dataclass(frozen=True)
@@ -174,7 +177,7 @@ class FuelLP:
     of each `solve`. Columns w+ and w- in [0, 1] per control (u = u_max (w+ - w-)), cost their sum; rows in
     units of the state scale. The optimal basis of each solve warm-starts the next: rows are matched by their
     pair, new rows enter basic, so a relinearized LP (whose rows barely move) and a solve with rows added by
-    constraint generation take a few dual simplex iterations instead of a solve from scratch."""
+    constraint generation take a few (primal) simplex iterations instead of a solve from scratch."""
 
     def __init__(self, scenario: Scenario, maps: HorizonMaps | None = None):
         s = self.scenario = scenario
@@ -212,7 +215,8 @@ class FuelLP:
                     np.zeros(self.n_cols), np.ones(self.n_cols), lower, upper, a.indptr.astype(np.int32),
                     a.indices.astype(np.int32), a.data, np.zeros(self.n_cols, dtype=np.int32))
         keys = _row_keys(s, pairs)
-        self._warm_start(h, keys)
+        if self._warm_start(h, keys):
+            h.setOptionValue("simplex_strategy", PRIMAL_SIMPLEX)
         if self.stop_at is not None:
             h.setOptionValue("time_limit", max(self.stop_at - time.perf_counter(), LP_MIN_TIME_S))
         h.run()
@@ -228,12 +232,12 @@ class FuelLP:
         w = x[: self.n_cols // 2] - x[self.n_cols // 2 :]
         return (np.clip(w, -1.0, 1.0) * s.u_max).reshape(s.n_agents, s.horizon, s.nu), h.modelStatusToString(status)
 
-    def _warm_start(self, h, keys: np.ndarray) -> None:
+    def _warm_start(self, h, keys: np.ndarray) -> bool:
         """Give h the last solve's basis: its column statuses, the statuses of the rows whose pairs it had, the
-        others basic. A basis whose count of basic variables no longer matches the rows (a nonbasic row was
-        dropped) is not given: the solve starts from scratch."""
+        others basic; whether it was given. A basis whose count of basic variables no longer matches the rows (a
+        nonbasic row was dropped) is not: the solve starts from scratch."""
         if self._basis is None:
-            return
+            return False
         cols, eq_rows, rows, old_keys = self._basis
         basic = _core.HighsBasisStatus.kBasic
         status = np.full(len(keys), basic, dtype=object)
@@ -243,10 +247,11 @@ class FuelLP:
         row_status = np.concatenate([eq_rows, status])
         n_basic = int(np.sum(np.array(cols, dtype=object) == basic)) + int(np.sum(row_status == basic))
         if n_basic != len(row_status):
-            return
+            return False
         b = _core.HighsBasis()
         b.col_status, b.row_status, b.valid = cols, list(row_status), True
         h.setBasis(b)
+        return True
 
 
 def _row_keys(scenario: Scenario, pairs: NearPairs) -> np.ndarray:
