@@ -24,7 +24,6 @@ from planner.refiner.state import RunState
 
 POLISH_BELOW = 1e-3  # polish only solves tighter than this: a loose first convex solve only shows the support
 WIDE_MARGIN = 10  # the last repair solve's margin, in collision margins: room for ADMM's residuals
-LP_SCORE_S = 0.05  # room kept before the promise to roll out and score an LP round's plan (1000 agents: ~20 ms)
 LP_PER_FACTORIZATION = 3  # a run's first exact LP takes up to about this many of its QP factorizations
 
 
@@ -146,7 +145,7 @@ def polish_rounds(state: RunState, start: Candidate, first_round_s: float = 0.0)
     estimate of the first LP's time (no round starts that would end past the deadline)."""
     p = state.problem
     # An LP that outlasts its estimate is cut at the promise, less room to score its plan.
-    lp_deadline = None if state.promise is None else state.promise - 2 * state.candidate_s - LP_SCORE_S
+    lp_deadline = None if state.promise is None else state.return_by()
     result = polish_plan(p.scenario, start.states, start.controls, rounds=p.settings.final.lp_rounds,
                          deadline=state.deadline, first_round_s=first_round_s, lp_deadline=lp_deadline)
     if result.cut or state.past_deadline():

@@ -21,6 +21,8 @@ from planner.refiner.vertex import VertexPlan
 # OSQP solve is bounded by it (OSQP's own time_limit), so one long ADMM solve cannot overrun it.
 GRACE_SHARE = 0.2
 GRACE_MIN_S = 0.1
+RETURN_ROOM_S = 0.05  # work that may run until the promise stops this much sooner: room to score its plan and
+#                      build the result (1000 agents: ~20 ms; more on a loaded machine)
 OSQP_MIN_TIME_S = 1e-3  # OSQP reads a time_limit of 0 as none: a solve begun at the promise still gets a bound
 
 StopCheck = Callable[[], bool]  # asked between solves: True when the caller wants the run to stop now
@@ -113,6 +115,11 @@ class RunState:
             return False
         return not self.stopped()
 
+    def return_by(self) -> float:
+        """The time (`time.perf_counter()`) by which work allowed to run until the promise must stop: the promise,
+        less twice the last candidate's time (to finish its plan) and RETURN_ROOM_S. Only under a time limit."""
+        return self.promise - 2 * self.candidate_s - RETURN_ROOM_S
+
     def stop_message(self) -> str:
         """Why the run stopped early: the caller's request, or its time limit (reached, or too near for the next
         piece of work that cannot be interrupted)."""
@@ -124,8 +131,8 @@ class RunState:
         """One OSQP solve (`QP.solve`), bounded by OSQP's own time_limit at the deadline (until_promise: at the
         promise) when the run has a time limit; unlimited runs solve exactly as `QP.solve` does."""
         if self.deadline is not None:
-            # A solve until the promise leaves room to finish its plan (twice the last candidate's time).
-            end = self.promise - 2 * self.candidate_s if until_promise else self.deadline
+            # A solve until the promise leaves room to finish its plan (twice the last candidate's time) and return.
+            end = self.return_by() if until_promise else self.deadline
             self.qp.update_settings(time_limit=max(end - time.perf_counter(), OSQP_MIN_TIME_S))
         return self.qp.solve()
 
