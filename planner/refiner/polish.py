@@ -35,6 +35,9 @@ from planner.refiner.finish import rollout
 from planner.scenario import Scenario
 
 POLISH_BUFFER = 0.5  # pairs closer than (1 + this) * d get half-spaces: the ones a local optimum can make tight
+# ... and on long horizons (more than IPM_MAX_CONTROLS controls per agent) only pairs closer than (1 + this) * d: a
+# pair stays near for many steps, each step's row is dense, and constraint generation brings in the rest
+LONG_HORIZON_BUFFER = 0.2
 HALF_SPACE_MARGIN = 1e-8  # relative margin on each required distance: HiGHS's feasibility tolerance cannot undo it
 COINCIDENT = 1e-6  # centres closer than this times d have no meaningful direction: no normal, polish declines
 FUEL_DECREASE = 1e-9  # a round must lower the fuel by at least this (relative) to replace the plan
@@ -290,11 +293,17 @@ def _polish_round(lp: FuelLP, states: np.ndarray, buffer: float, margin: float
     return None, None, solves, pairs.size, "pairs outside the buffer still collide"
 
 
+def lp_buffer(scenario: Scenario) -> float:
+    """The buffer of the pairs that get half-spaces in the LP rounds: LONG_HORIZON_BUFFER where each agent has
+    more than IPM_MAX_CONTROLS controls (dense rows), else POLISH_BUFFER."""
+    return LONG_HORIZON_BUFFER if scenario.horizon * scenario.nu > IPM_MAX_CONTROLS else POLISH_BUFFER
+
+
 def polish_plan(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *, rounds: int = ROUNDS,
-                buffer: float = POLISH_BUFFER, margin: float = HALF_SPACE_MARGIN, deadline: float | None = None,
+                buffer: float | None = None, margin: float = HALF_SPACE_MARGIN, deadline: float | None = None,
                 first_round_s: float = 0.0, lp_deadline: float | None = None) -> PolishResult:
     """Polish the plan (states (N, T+1, nx), controls (N, T, nu)): linearize its half-spaces (pairs within
-    (1 + buffer) d), solve that LP exactly, and repeat at the new plan up to `rounds` times while the fuel
+    (1 + buffer) d; None: `lp_buffer`), solve that LP exactly, and repeat at the new plan up to `rounds` times while the fuel
     drops: a round that lowers it by less than FUEL_DECREASE is discarded, one that lowers it by less than
     SETTLED is the last. deadline: a `time.perf_counter()` reading by which the rounds must have ended: a round
     starts only when the last one's duration (first_round_s, an estimate, before the first) fits before it
@@ -302,6 +311,7 @@ def polish_plan(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *,
     limit; the round then fails and the best plan so far stands); None: LPs run to the end. A round's plan
     replaces the one before only when it is feasible by `evaluate` and has less fuel (any feasible plan
     replaces an infeasible given one). See `PolishResult`."""
+    buffer = lp_buffer(scenario) if buffer is None else buffer
     lp = FuelLP(scenario)
     lp.stop_at = lp_deadline
     given = evaluate(scenario, states, controls)
@@ -341,7 +351,7 @@ def polish_plan(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *,
 
 
 def polish(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *, rounds: int = ROUNDS,
-           buffer: float = POLISH_BUFFER, margin: float = HALF_SPACE_MARGIN, deadline: float | None = None
+           buffer: float | None = None, margin: float = HALF_SPACE_MARGIN, deadline: float | None = None
            ) -> tuple[np.ndarray, np.ndarray] | None:
     """The polished plan (states (N, T+1, nx), controls (N, T, nu)) of `polish_plan`: feasible with less fuel
     than the given plan, or None when there is none (the given plan is already the LP's optimum, a near

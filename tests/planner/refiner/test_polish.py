@@ -13,9 +13,11 @@ from planner.metrics import state_scale
 from planner.refiner import FinalSettings, rollout
 from planner.refiner.polish import (
     HALF_SPACE_MARGIN,
+    LONG_HORIZON_BUFFER,
     POLISH_BUFFER,
     FuelLP,
     linearized_lp,
+    lp_buffer,
     near_pairs,
     polish,
     polish_plan,
@@ -199,6 +201,15 @@ def test_a_converged_swarm_plan_is_at_the_optimum_of_its_own_linearization(famil
     assert r.status == "converged" and r.metrics.feasible
     again = polish_plan(s, r.states, r.controls, rounds=2)
     assert again.fuel >= r.metrics.fuel * (1 - 1e-4)  # within 0.01 % of the local optimum
+
+
+def test_a_long_horizon_plan_of_the_tight_buffer_is_at_the_optimum_of_the_wide_one():
+    s = sample("pro-10", 1)  # T = 100: dense rows, so its LP rounds take half-spaces for the nearest pairs only
+    assert lp_buffer(s) == LONG_HORIZON_BUFFER < POLISH_BUFFER == lp_buffer(sample("di2d-10", 1))
+    r = refine(s)
+    assert r.status == "converged" and r.metrics.feasible
+    wide = polish_plan(s, r.states, r.controls, rounds=2, buffer=POLISH_BUFFER)  # every pair within 1.5 d
+    assert wide.fuel >= r.metrics.fuel * (1 - 1e-4)  # within 0.01 % of the local optimum of the wider LP
 
 
 def test_long_horizon_cwh_lp_plan_meets_its_goals_exactly():
