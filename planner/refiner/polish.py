@@ -60,7 +60,7 @@ IPM_MIN_AGENTS = 50  # ... and at least this many agents goes to HiGHS's interio
 LP_MIN_TIME_S = 1e-3  # an LP begun at its cut-off still gets this long (HiGHS needs a positive time limit)
 COLUMNWISE, MINIMIZE = 1, 1  # HiGHS's codes for a column-wise matrix and for minimization
 # HiGHS's primal simplex for warm starts: a relinearized LP moves every row, so the last basis is neither primal nor
-# dual feasible, and the primal simplex repairs it in far less time than the dual (bench/results/scale.json)
+# dual feasible, and the primal simplex repairs it in far less time than the dual (bench/results/lp_primal.json)
 PRIMAL_SIMPLEX = 4
 
 
@@ -212,7 +212,7 @@ class FuelLP:
         h = _core._Highs()
         for option, value in HIGHS_OPTIONS.items():
             h.setOptionValue(option, value)
-        cold_ipm = self._basis is None and s.horizon * s.nu <= IPM_MAX_CONTROLS and s.n_agents >= IPM_MIN_AGENTS
+        cold_ipm = self._basis is None and not dense_rows(s) and s.n_agents >= IPM_MIN_AGENTS
         h.setOptionValue("solver", "ipm" if cold_ipm else "simplex")  # crossover (on by default) gives the basis
         h.passModel(self.n_cols, a.shape[0], a.nnz, COLUMNWISE, MINIMIZE, 0.0, np.ones(self.n_cols),
                     np.zeros(self.n_cols), np.ones(self.n_cols), lower, upper, a.indptr.astype(np.int32),
@@ -293,10 +293,16 @@ def _polish_round(lp: FuelLP, states: np.ndarray, buffer: float, margin: float
     return None, None, solves, pairs.size, "pairs outside the buffer still collide"
 
 
+def dense_rows(scenario: Scenario) -> bool:
+    """Whether each agent has more than IPM_MAX_CONTROLS controls (a long horizon): each half-space row is then
+    dense in them."""
+    return scenario.horizon * scenario.nu > IPM_MAX_CONTROLS
+
+
 def lp_buffer(scenario: Scenario) -> float:
-    """The buffer of the pairs that get half-spaces in the LP rounds: LONG_HORIZON_BUFFER where each agent has
-    more than IPM_MAX_CONTROLS controls (dense rows), else POLISH_BUFFER."""
-    return LONG_HORIZON_BUFFER if scenario.horizon * scenario.nu > IPM_MAX_CONTROLS else POLISH_BUFFER
+    """The buffer of the pairs that get half-spaces in the LP rounds: LONG_HORIZON_BUFFER where rows are dense
+    (`dense_rows`), else POLISH_BUFFER."""
+    return LONG_HORIZON_BUFFER if dense_rows(scenario) else POLISH_BUFFER
 
 
 def polish_plan(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *, rounds: int = ROUNDS,
