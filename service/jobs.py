@@ -64,6 +64,7 @@ RETRY_AFTER_MAX_S = 60  # Retry-After never asks a client to wait longer than th
 REFINE_S_PRIOR = 0.1  # refine-time guess before any plan ends: an early retry costs one 429, a late one idles workers
 RECENT_REFINES = 16  # Retry-After uses the median of this many most recent refine times: robust to one outlier
 FIRST, NEXT = 0, 1  # queue priorities: a job that never started goes before new ones
+TASK_STOP_S = 5.0  # how long the stop waits for its cancelled tasks: each only has to unwind, never to finish a job
 SWEEP_PERIOD_S = (0.5, 60.0)  # bounds of the TTL sweeper's period (a quarter of the TTL)
 
 TIME_LIMIT = SolverStatus.TIME_LIMIT.value  # the solver status of a refinement stopped early
@@ -228,9 +229,13 @@ class JobManager:
     async def stop(self) -> None:
         for t in self._tasks:
             t.cancel()
-        for t in self._tasks:
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await t
+        if self._tasks:  # bounded: a task that swallowed its cancellation must not hold up the stop forever
+            done, pending = await asyncio.wait(self._tasks, timeout=TASK_STOP_S)
+            for t in done:
+                if not t.cancelled() and t.exception() is not None:
+                    log.error("task %s ended with %r", t.get_name(), t.exception())
+            for t in pending:
+                log.error("task %s did not stop within %g s of its cancellation", t.get_name(), TASK_STOP_S)
         self._tasks.clear()
         for job in list(self._live.values()):
             if job.status == JobStatus.RUNNING and job.persist:

@@ -27,6 +27,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 from service import worker
+from service.core.timeouts import within
 
 log = logging.getLogger("service.pool")
 
@@ -172,7 +173,7 @@ class WorkerSlot:
                 job_r.close()
                 res_w.close()
                 self._proc, self._conn, self._answers = proc, job_w, _FrameReader(res_r)
-                kind, pid = await asyncio.wait_for(self._receive(), START_TIMEOUT_S)
+                kind, pid = await within(self._receive(), START_TIMEOUT_S)
                 if kind != "ready":
                     raise RuntimeError(f"unexpected first message {kind!r}")
                 self.pid = pid
@@ -403,9 +404,9 @@ class WorkerSlot:
         try:
             if loop.time() < stop_at:
                 with contextlib.suppress(TimeoutError):
-                    return await asyncio.wait_for(asyncio.shield(fut), stop_at - loop.time())
+                    return await within(asyncio.shield(fut), stop_at - loop.time())
             self.request_stop()  # the refinement stops itself at its time limit; this is for jobs that did not
-            return await asyncio.wait_for(fut, max(kill_at - loop.time(), 0.0))
+            return await within(fut, kill_at - loop.time())
         finally:
             fut.cancel()  # a no-op once it has its message
 

@@ -16,6 +16,7 @@ import pytest
 from service import jsonio
 from service.app import begin_shutdown
 from service.core.status import JobStatus
+from service.core.timeouts import within
 from tests.service.conftest import Running, make_settings, running
 from tests.service.slow import slow
 from tests.service.test_e2e import READY_WITHIN_S, ROOT, STOP_WITHIN_S, free_port
@@ -125,3 +126,23 @@ def test_sigterm_ends_an_open_stream_with_its_last_event_without_the_graceful_ti
     assert events and events[-1][0] == "shutdown", rest[-500:]
     text = log.read_text()
     assert "graceful shutdown exceeded" not in text and "CancelledError" not in text, text[-2000:]
+
+
+async def test_a_wait_cancelled_as_its_answer_arrives_is_still_cancelled():
+    """The race that once hung the service's stop on Python 3.11 (asyncio.wait_for swallowed the cancellation
+    and the slot's task went back to the queue): the answer is set and the task cancelled before it runs again."""
+    answer = asyncio.get_running_loop().create_future()
+    waiting = asyncio.create_task(within(asyncio.shield(answer), LONG_POLL_S))
+    await asyncio.sleep(0)  # the task now waits for the answer
+    answer.set_result("the job's answer")
+    waiting.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await waiting
+
+
+async def test_a_bounded_wait_gives_the_answer_in_time_and_a_timeout_after_it():
+    done = asyncio.get_running_loop().create_future()
+    done.set_result(1)
+    assert await within(done, 0) == 1
+    with pytest.raises(TimeoutError):
+        await within(asyncio.sleep(LONG_POLL_S), 0.01)

@@ -21,6 +21,7 @@ from service.api.guard import guarded_router
 from service.api.offload import sized
 from service.core.shutdown import SHUTTING_DOWN, Stopping
 from service.core.status import JobStatus
+from service.core.timeouts import within
 from service.guess_adapter import guess_document
 from service.jobs import Failure, Job
 
@@ -64,7 +65,7 @@ async def post_solve(
     timeout = job.options["timeout_s"]
     deadline = max(DEADLINE_FACTOR * timeout, timeout + DEADLINE_SLACK_S)
     try:
-        await asyncio.wait_for(shutdown.wait_for(job.done, None), deadline)
+        await within(shutdown.wait_for(job.done, None), deadline)
     except TimeoutError:
         svc.jobs.cancel(job, "no result within the deadline")
         raise HTTPException(504, f"no refined plan within {deadline:g} s (queued or running too long)") from None
