@@ -48,6 +48,10 @@ from planner.scenario import Limits, Scenario
 # positions outside the exact tubes by about that much (times the horizon's amplification); 100 times it keeps
 # two such plans of different groups apart.
 LINK_SLACK = 1e-4
+# A group stopped at its share of a time limit continues with the time the others left only if its share of it is
+# at least this: a continued run sets its problem up again, which costs milliseconds.
+CONTINUE_MIN_S = 0.02
+SIZES_SHOWN = 10  # the message lists this many group sizes, then a count
 
 
 def _powers(a: np.ndarray, count: int) -> np.ndarray:
@@ -179,60 +183,43 @@ def _merged(
     return states, controls
 
 
-def refine_groups(
+def _better(before: RefineResult, after: RefineResult) -> RefineResult:
+    """A group's result once it continued from its plan: the better plan of the two (a feasible one, then the
+    lower fuel; with neither feasible, the smaller violation), with the counts, histories and times of both."""
+
+    def rank(r: RefineResult) -> tuple[bool, float]:
+        return not r.metrics.feasible, r.metrics.fuel if r.metrics.feasible else r.metrics.relative_violations.max()
+
+    best = min((after, before), key=rank)
+    return replace(
+        best,
+        iterations=before.iterations + after.iterations,
+        osqp_iterations=before.osqp_iterations + after.osqp_iterations,
+        history=before.history + after.history,
+        timings={key: before.timings[key] + after.timings[key] for key in ("setup_s", "solve_s", "finish_s", "total_s")},
+        setups=before.setups + after.setups,
+    )
+
+
+def _assembled(
     scenario: Scenario,
-    states: np.ndarray | None,
-    controls: np.ndarray | None,
-    settings: RefinerSettings,
-    refine: GroupRefine,
-    should_stop: StopCheck | None = None,
-    on_feasible: FeasibleCallback | None = None,
-) -> RefineResult | None:
-    """The swarm refined group by group (`groups`), each group as its own scenario from its part of the start
-    (states (N, T+1, nx), controls (N, T, nu), or None), merged; None when the swarm is one group.
-
-    A time limit is shared: each group gets the time left times its share of the agents still to come, so it
-    ends by the call's deadline plus its own grace (the promise holds). `should_stop` goes to every group.
-    `on_feasible` is called once, with the merged plan, when the last group finds its first feasible plan and
-    every earlier group returned a feasible one. The result: plans in the agents' order, the merged plan's
-    metrics, the worst status, counts, histories and times summed (total_s the wall time)."""
-    t_start = time.perf_counter()
-    parts = groups(scenario)
-    if len(parts) == 1:
-        return None
-    limit = settings.time_limit_s
-    results: list[RefineResult] = []
-    first_feasible_s = None
-
-    def merged_feasible(x: np.ndarray, u: np.ndarray, _: Metrics) -> None:
-        nonlocal first_feasible_s
-        plan = _merged(scenario, parts, [(r.states, r.controls) for r in results] + [(x, u)])
-        metrics = evaluate(scenario, *plan)
-        if metrics.feasible and first_feasible_s is None:
-            first_feasible_s = time.perf_counter() - t_start
-            on_feasible(*plan, metrics)
-
-    for k, agents in enumerate(parts):
-        cfg = settings
-        if limit is not None:  # the time left, shared by the groups still to come in proportion to their agents
-            left = max(limit - (time.perf_counter() - t_start), 0.0)
-            cfg = replace(settings, time_limit_s=left * len(agents) / sum(len(rest) for rest in parts[k:]))
-        watched = on_feasible is not None and k == len(parts) - 1 and all(r.metrics.feasible for r in results)
-        results.append(
-            refine(
-                subset(scenario, agents),
-                None if states is None else np.asarray(states)[agents],
-                None if controls is None else np.asarray(controls)[agents],
-                cfg,
-                should_stop=should_stop,
-                on_feasible=merged_feasible if watched else None,
-            )
-        )
+    parts: list[np.ndarray],
+    results: list[RefineResult],
+    continued: int,
+    total: float,
+    first_feasible_s: float | None,
+    warm_started: bool,
+) -> RefineResult:
+    """The swarm's result from its groups': plans in the agents' order, the merged plan's metrics, the worst
+    status, counts, histories and times summed (total_s the wall time)."""
     plan = _merged(scenario, parts, [(r.states, r.controls) for r in results])
     metrics = evaluate(scenario, *plan)
     status = max((r.status for r in results), key=STATUS_ORDER.index)
-    sizes = ", ".join(str(len(agents)) for agents in parts)
+    shown = ", ".join(str(len(agents)) for agents in parts[:SIZES_SHOWN])
+    sizes = shown if len(parts) <= SIZES_SHOWN else f"{shown} and {len(parts) - SIZES_SHOWN} more"
     notes = [f"{len(parts)} independent groups of agents ({sizes}), refined apart"]
+    if continued:
+        notes.append(f"{continued} stopped at their share of the time limit continued with the time left")
     notes += [
         f"group {k}: {r.message}"
         for k, r in enumerate(results)
@@ -241,7 +228,6 @@ def refine_groups(
     if status in (SolverStatus.CONVERGED, SolverStatus.MAX_ITERATIONS) and not metrics.feasible:  # across groups
         status = SolverStatus.INFEASIBLE
         notes.append(f"no feasible plan found: largest relative violation {metrics.relative_violations.max():.3g}")
-    total = time.perf_counter() - t_start
     setup, solve = (sum(r.timings[key] for r in results) for key in ("setup_s", "solve_s"))
     timings = {"setup_s": setup, "solve_s": solve, "finish_s": total - setup - solve, "total_s": total}
     if first_feasible_s is not None:
@@ -255,7 +241,74 @@ def refine_groups(
         osqp_iterations=sum(r.osqp_iterations for r in results),
         history=[record for r in results for record in r.history],
         timings=timings,
-        warm_started=states is not None,
+        warm_started=warm_started,
         message="; ".join(notes),
         setups=sum(r.setups for r in results),
     )
+
+
+def refine_groups(
+    scenario: Scenario,
+    states: np.ndarray | None,
+    controls: np.ndarray | None,
+    settings: RefinerSettings,
+    refine: GroupRefine,
+    should_stop: StopCheck | None = None,
+    on_feasible: FeasibleCallback | None = None,
+) -> RefineResult | None:
+    """The swarm refined group by group (`groups`), each group as its own scenario from its part of the start
+    (states (N, T+1, nx), controls (N, T, nu), or None), merged; None when the swarm is one group.
+
+    A time limit is shared: each group gets the time left times its share of the agents still to come, so it
+    ends by the call's deadline plus its own grace (the promise holds). The groups stopped at their share then
+    continue from their plans, in turn, with the time the others left (shared the same way), so that one slow
+    group among many quick ones is not cut off while most of the limit is still unused. `should_stop` goes to
+    every group. `on_feasible` is called once, with the merged plan, as soon as every group has a feasible plan
+    (reported by the last group to find one while it runs)."""
+    t_start = time.perf_counter()
+    parts = groups(scenario)
+    if len(parts) == 1:
+        return None
+    limit = settings.time_limit_s
+    results: list[RefineResult] = []
+    first_feasible_s = None
+
+    def left() -> float:
+        return max(limit - (time.perf_counter() - t_start), 0.0)
+
+    def run(k: int, start: tuple, time_limit_s: float | None) -> RefineResult:
+        """Group k refined from `start` (its states and controls, None for the refiner's own); the merged plan
+        is watched for the swarm's first feasible one when every other group's plan is feasible."""
+        watched = on_feasible is not None and first_feasible_s is None and all(
+            r.metrics.feasible for j, r in enumerate(results) if j != k) and len(results) >= len(parts) - 1
+
+        def report(x: np.ndarray, u: np.ndarray, _: Metrics) -> None:
+            nonlocal first_feasible_s
+            plans = [(r.states, r.controls) for r in results]
+            plans[k:k + 1] = [(x, u)]  # the group's plan in its place (appended while the first pass runs)
+            plan = _merged(scenario, parts, plans)
+            metrics = evaluate(scenario, *plan)
+            if metrics.feasible and first_feasible_s is None:
+                first_feasible_s = time.perf_counter() - t_start
+                on_feasible(*plan, metrics)
+
+        cfg = settings if time_limit_s is None else replace(settings, time_limit_s=time_limit_s)
+        return refine(subset(scenario, parts[k]), *start, cfg, should_stop=should_stop,
+                      on_feasible=report if watched else None)
+
+    for k, agents in enumerate(parts):
+        start = tuple(None if a is None else np.asarray(a)[agents] for a in (states, controls))
+        # The time left, shared by the groups still to come in proportion to their agents.
+        share = None if limit is None else left() * len(agents) / sum(len(rest) for rest in parts[k:])
+        results.append(run(k, start, share))
+    continued = 0
+    if limit is not None:  # the time the others left goes to the groups stopped at their share, from their plans
+        stopped = [k for k, r in enumerate(results) if r.status == SolverStatus.TIME_LIMIT]
+        for i, k in enumerate(stopped):
+            share = left() * len(parts[k]) / sum(len(parts[j]) for j in stopped[i:])
+            if share < CONTINUE_MIN_S or (should_stop is not None and should_stop()):
+                break
+            results[k] = _better(results[k], run(k, (results[k].states, results[k].controls), share))
+            continued += 1
+    return _assembled(scenario, parts, results, continued, time.perf_counter() - t_start, first_feasible_s,
+                      warm_started=states is not None)

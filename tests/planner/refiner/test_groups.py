@@ -3,6 +3,7 @@ and the plans merged; a swarm that is one group takes the whole-swarm path uncha
 
 import math
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -10,13 +11,14 @@ import pytest
 from planner import RefinerSettings, Scenario, SolverStatus, evaluate, refine, sample, sample_swarm
 from planner.dynamics import discrete, rollout
 from planner.refiner import StartSettings
-from planner.refiner.groups import groups, reach_tubes
+from planner.refiner.groups import groups, reach_tubes, refine_groups, unsplit
 from planner.refiner.problem import Problem
 from planner.refiner.run import _run
 from planner.refiner.state import GRACE_MIN_S, GRACE_SHARE
 
 WHOLE = RefinerSettings(start=StartSettings(split_groups=False))
 FAR = 1000  # separation lengths between copies of a swarm: far beyond its tubes (a few units wide)
+LIMIT_S = 60.0  # a time limit far above what a copy of di2d-10 takes: never an expected duration
 
 
 def moved(scenario: Scenario, dx: float) -> list[dict]:
@@ -181,3 +183,35 @@ def test_a_time_limit_on_a_grouped_swarm_is_shared_and_keeps_its_promise():
     assert wall <= max((1 + GRACE_SHARE) * limit, limit + GRACE_MIN_S)
     assert r.status in (SolverStatus.TIME_LIMIT, SolverStatus.CONVERGED) and r.states.shape == (150, 11, 4)
     assert r.timings["total_s"] <= wall
+
+
+def test_a_group_stopped_at_its_share_of_the_limit_continues_with_the_time_the_others_left(two_copies):
+    # The first copy's run stops at once, as on a loaded machine whose share of the limit passed in a pause;
+    # the second copy converges well within the limit, so the first continues from its plan and converges.
+    swarm, copies = two_copies
+    calls = []
+
+    def first_run_cut_short(scenario, states, controls, settings, *, should_stop, on_feasible):
+        calls.append(settings.time_limit_s)
+        if len(calls) == 1:
+            settings = replace(settings, time_limit_s=0.0)
+        return refine(scenario, states, controls, settings, should_stop=should_stop, on_feasible=on_feasible)
+
+    seen = []
+    r = refine_groups(swarm, None, None, unsplit(RefinerSettings(time_limit_s=LIMIT_S)), first_run_cut_short,
+                      on_feasible=lambda x, u, m: seen.append(m))
+    assert len(calls) == 3 and calls[2] > calls[0]  # group 0, group 1, then group 0 again with more time
+    assert r.status == SolverStatus.CONVERGED and "1 stopped at their share of the time limit continued" in r.message
+    cut = refine(copies[0], settings=RefinerSettings(time_limit_s=0.0))  # what the first run returned
+    continued = evaluate(copies[0], r.states[:10], r.controls[:10])
+    assert not cut.metrics.feasible and continued.feasible and r.metrics.feasible
+    # Another local optimum than the cold run's may be reached from the cut plan: within 1 % of its fuel.
+    assert continued.fuel <= 1.01 * refine(copies[0]).metrics.fuel
+    assert len(seen) == 1 and seen[0].feasible
+
+
+def test_a_swarm_of_many_groups_names_a_few_sizes_and_counts_the_rest():
+    base = sample("di2d-10", 0)
+    lone = [{"start": [k * FAR, 0.0, 0.0, 0.0], "goal": [k * FAR + 0.5, 0.0, 0.0, 0.0]} for k in range(12)]
+    r = refine(with_agents(base, lone))
+    assert r.message.startswith("12 independent groups of agents (1, 1, 1, 1, 1, 1, 1, 1, 1, 1 and 2 more)")
