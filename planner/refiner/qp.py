@@ -22,10 +22,19 @@ import scipy.sparse as sp
 from planner.refiner.layout import core_csc, csc_layout
 from planner.refiner.pattern import Pattern, normals
 from planner.refiner.problem import Problem
+from planner.scenario import Scenario
 
 # Seconds per constraint entry of the last OSQP setup in this process: a first setup's cost, estimated before it
 # runs (a time limit must not start a factorization it cannot finish).
 SETUP_RATE = [0.0]
+# ADMM's initial step size (OSQP's rho) by dynamics (evidence: bench/results/osqp_rho.json):
+DI_RHO = 0.2  # twice OSQP's default: fewer ADMM iterations per QP of a swarm, the same or lower fuel on the medians
+CWH_RHO = 0.1  # OSQP's default: 0.2 sent many pro-10 and pro-20 runs to worse local optima (fuel up to +16 %)
+
+
+def admm_rho(scenario: Scenario) -> float:
+    """OSQP's initial rho for a QP of `scenario`: CWH_RHO for CWH dynamics, else DI_RHO."""
+    return CWH_RHO if scenario.dynamics.model == "cwh" else DI_RHO
 
 
 class QP:
@@ -151,6 +160,7 @@ class QP:
             check_dualgap=False,
             warm_starting=True,
             alpha=cfg.osqp.alpha,
+            rho=admm_rho(p.scenario) if cfg.osqp.rho is None else cfg.osqp.rho,
             check_termination=cfg.osqp.check_termination,
         )
         if carry is not None:

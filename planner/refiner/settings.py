@@ -102,6 +102,7 @@ class OsqpSettings:
 
     max_iter: int = 4000  # enough for a loose solve of the largest families; a solve that needs more is stuck
     alpha: float = 1.6  # ADMM over-relaxation, OSQP's default
+    rho: float | None = None  # ADMM's initial step size; None: by the dynamics (`planner.refiner.qp.admm_rho`)
     check_termination: int = 10  # check convergence every this many iterations: warm-started solves end early
 
 

@@ -7,7 +7,7 @@ from planner import RefinerSettings, evaluate, load_scenario, refine, sample
 from planner.dynamics import discrete, horizon_maps
 from planner.guesses import min_energy
 from planner.reference import lp_optimum
-from planner.refiner import FinalSettings, finish, repair, rollout
+from planner.refiner import FinalSettings, OsqpSettings, finish, repair, rollout
 from tests.cases import cw_transition
 from tests.planner.refiner.scenarios import rest_to_rest
 
@@ -133,8 +133,9 @@ def test_repair_that_would_exceed_the_control_bound_is_none():
 def test_repair_keeps_saturated_burns_and_the_terminal_states_of_a_two_agent_overlap():
     s = sample("di2d-10", 3)
     # A plan of the ADMM final phase: its pairs keep the collision margin, so only the pushed pair overlaps
-    # (the LP rounds' plans hold many pairs exactly at their distance).
-    plan = refine(s, settings=RefinerSettings(final=FinalSettings(lp_above=s.n_agents)))
+    # (the LP rounds' plans hold many pairs exactly at their distance). ADMM's rho of 0.1 gives the plan this
+    # case was built on (at 0.2 another pair sits near its distance and the first-order repair moves it too).
+    plan = refine(s, settings=RefinerSettings(final=FinalSettings(lp_above=s.n_agents), osqp=OsqpSettings(rho=0.1)))
     assert plan.metrics.feasible
     # Push agent i toward agent j at their closest step by 0.2 % of the required distance, keeping x(T).
     pos = plan.states[:, :, : s.dim]

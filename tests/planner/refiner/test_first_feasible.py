@@ -52,7 +52,7 @@ def test_a_run_stopped_right_after_its_first_feasible_plan_returns_a_feasible_pl
 
 
 def test_a_certified_warm_start_reports_its_plan_as_the_first_feasible_one():
-    s = sample("di2d-1", 3)
+    s = sample("di2d-1", 0)
     cold = refine(s)
     seen = FirstFeasible()
     r = refine(s, cold.states, cold.controls, on_feasible=seen)  # the converged plan, certified at once

@@ -9,7 +9,7 @@ import pytest
 from planner import RefinerSettings, Scenario, SolverStatus, evaluate, load_scenario, refine, sample, sample_swarm
 from planner.guesses import interpolation
 from planner.reference import cvxpy_subproblem
-from planner.refiner import LoopSettings
+from planner.refiner import LoopSettings, OsqpSettings
 
 
 @pytest.mark.parametrize("family,seed", [("di2d-1", 0), ("di2d-1", 4), ("di2d-10", 0), ("pro-1", 1)])
@@ -104,11 +104,12 @@ def test_a_clear_start_goes_straight_to_the_final_phase():
 
 
 def test_a_loop_whose_fuel_settles_with_slacks_left_hands_over_to_the_lp_rounds():
-    s = sample_swarm("swarm-2d", 50, 1)  # its loop jitters at slacks of about 0.008, above slack_tol
-    settled = refine(s)
+    s = sample_swarm("swarm-2d", 50, 1)  # with ADMM's rho at 0.1 its loop jitters at slacks of about 0.008
+    jitter = OsqpSettings(rho=0.1)
+    settled = refine(s, settings=RefinerSettings(osqp=jitter))
     assert settled.message.startswith("SCP loop's fuel settled at slack")
     assert settled.status == SolverStatus.CONVERGED and evaluate(s, settled.states, settled.controls).feasible
-    kept_going = refine(s, settings=RefinerSettings(loop=replace(LoopSettings(), settle_iterations=10**6)))
+    kept_going = refine(s, settings=RefinerSettings(loop=replace(LoopSettings(), settle_iterations=10**6), osqp=jitter))
     assert kept_going.iterations > settled.iterations  # without the rule the loop runs on
     assert settled.metrics.fuel <= kept_going.metrics.fuel * 1.005
 
