@@ -43,8 +43,7 @@ def case(name: str, scenarios: list, rho: float) -> dict:
     runs = []
     for k, s in enumerate(scenarios):
         order = [("default", RefinerSettings()), ("tried", tried)]
-        row = dict((label, _run(s, cfg)) for label, cfg in (order if k % 2 == 0 else order[::-1]))
-        runs.append(row)
+        runs.append({label: _run(s, cfg) for label, cfg in (order if k % 2 == 0 else order[::-1])})
     fuel = [r["tried"]["fuel"] / r["default"]["fuel"] for r in runs]
     out = {"case": name, "instances": len(runs),
            "time_ratio_median": statistics.median(r["tried"]["wall_s"] / r["default"]["wall_s"] for r in runs),

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from planner.refiner.polish import polish_plan
-from planner.refiner.result import Candidate, IterationRecord
+from planner.refiner.result import Candidate, IterationRecord, plan_order
 from planner.refiner.sequential import BLOCKS_ABOVE, improve_in_blocks
 from planner.refiner.state import RunState
 
@@ -29,7 +29,7 @@ LP_PER_FACTORIZATION = 3  # a run's first exact LP takes up to about this many o
 
 def best_candidate(candidates: list[Candidate]) -> Candidate:
     """The candidate to return: feasible with least fuel, else the least largest relative violation."""
-    return min(candidates, key=lambda c: (not c.feasible, c.metrics.fuel if c.feasible else c.metrics.relative_violations.max()))
+    return min(candidates, key=lambda c: plan_order(c.metrics))
 
 
 def final_phase(state: RunState, z: np.ndarray, warm: bool) -> list[Candidate]:
