@@ -37,6 +37,24 @@ def admm_rho(scenario: Scenario) -> float:
     return CWH_RHO if scenario.dynamics.model == "cwh" else DI_RHO
 
 
+class OneFactorOSQP(osqp.OSQP):
+    """`osqp.OSQP` whose `setup` given `rho` factors the KKT system once. osqp-python 1.1's setup builds the
+    solver with the settings' rho and then calls `update_rho` with the same value: a second factorization, which
+    doubled the cost of every setup. Here rho reaches the settings while no solver exists yet (`update_settings`
+    then only records it), and setup never sees it, so it makes no second call."""
+
+    _initial_rho: float | None = None
+
+    def setup(self, *data, **settings):  # data: P, q, A, l, u as osqp.OSQP.setup takes them
+        self._initial_rho = settings.pop("rho", None)
+        super().setup(*data, **settings)
+
+    def update_settings(self, **kwargs):
+        if self._solver is None and self._initial_rho is not None:  # inside setup, before the solver is built
+            kwargs.setdefault("rho", self._initial_rho)
+        super().update_settings(**kwargs)
+
+
 class QP:
     """The QP of one run: its OSQP solver, the pattern it is set up for, the duals of its last solve, and
     counts of setups and ADMM iterations."""
@@ -44,7 +62,7 @@ class QP:
     def __init__(self, problem: Problem):
         self.problem = problem
         self.pattern = Pattern.empty()
-        self.solver: osqp.OSQP | None = None
+        self.solver: OneFactorOSQP | None = None
         self.y: np.ndarray | None = None  # duals of the last solve, for the next setup
         self.tr_cols = np.zeros(0, dtype=int)  # columns under the trust region
         self.setups = 0
@@ -144,7 +162,7 @@ class QP:
         self._rho = self._rho_now = rho
         p_mat = sp.csc_matrix((rho, np.arange(n_var), np.arange(n_var + 1)), shape=(n_var, n_var))  # diagonal
         self._q_lin = np.concatenate([core.q, np.full(k_rows, cfg.loop.penalty)])
-        self.solver = osqp.OSQP(algebra="builtin")  # named: the default probes (and fails to import) CUDA and MKL
+        self.solver = OneFactorOSQP(algebra="builtin")  # named: the default probes (and fails to import) CUDA and MKL
         self.solver.setup(
             p_mat,
             self._q_lin - rho * z,

@@ -2,6 +2,7 @@
 final bounds pin the slacks, and duals carried to a new setup save ADMM iterations."""
 
 import numpy as np
+import osqp
 import pytest
 import scipy.sparse as sp
 
@@ -10,7 +11,7 @@ from planner.guesses import interpolation, min_energy
 from planner.refiner.layout import core_csc, core_pattern
 from planner.refiner.pattern import initial_pattern
 from planner.refiner.problem import Problem
-from planner.refiner.qp import QP
+from planner.refiner.qp import QP, OneFactorOSQP
 
 
 @pytest.mark.parametrize("family", ["di2d-10", "pro-1"])
@@ -77,3 +78,20 @@ def test_duals_carried_to_a_new_setup_save_admm_iterations():
     fresh.setup(x, qp.pattern, margin)  # primal warm start only
     cold = fresh.solve().info.iter
     assert carried < cold
+
+
+def test_a_setup_given_rho_solves_as_osqps_own_with_that_rho():
+    # A small box-constrained QP: min 1/2 |x|^2 + q.x over -1 <= x_i + x_(i+1) <= 1 and -2 <= x_i <= 2.
+    n = 6
+    p_mat = sp.eye(n, format="csc")
+    a_mat = sp.vstack([sp.eye(n - 1, n) + sp.eye(n - 1, n, k=1), sp.eye(n)], format="csc")
+    q = np.linspace(-3.0, 3.0, n)
+    lo, hi = np.r_[-np.ones(n - 1), -2 * np.ones(n)], np.r_[np.ones(n - 1), 2 * np.ones(n)]
+    runs = []
+    for cls in (osqp.OSQP, OneFactorOSQP):
+        solver = cls(algebra="builtin")
+        solver.setup(p_mat, q, a_mat, lo, hi, verbose=False, rho=0.37, eps_abs=1e-9, eps_rel=1e-9)
+        assert solver.settings.rho == pytest.approx(0.37)
+        runs.append(solver.solve(raise_error=True))
+    assert runs[0].info.iter == runs[1].info.iter
+    np.testing.assert_array_equal(runs[0].x, runs[1].x)
