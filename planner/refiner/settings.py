@@ -94,6 +94,7 @@ class VertexSettings:
     support: int = 8  # vertices on subsets of this many largest other controls are tried: small, as subsets grow fast
     pivots: int = 8  # up to this many times, the burns the primer vector asks for join the support
     near: float = 0.05  # half-spaces and controls this close (relative) to tight count as tight: iterates are inexact
+    margin: float = 1e-8  # relative margin on obstacle distances: a vertex is solved and rolled out exactly, unlike ADMM
 
 
 @dataclass(frozen=True)

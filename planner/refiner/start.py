@@ -25,7 +25,7 @@ from planner.guesses import controls_from_states, interpolation, min_energy
 from planner.refiner.finish import rollout
 from planner.refiner.pattern import Pattern
 from planner.refiner.problem import Problem
-from planner.refiner.result import Candidate, IterationRecord, RefineResult
+from planner.refiner.result import Candidate, IterationRecord, RefineResult, plan_order
 from planner.refiner.sequential import sequential_plan
 from planner.refiner.settings import RefinerSettings
 from planner.refiner.state import RunState
@@ -79,7 +79,9 @@ def check_start(state: RunState, z: np.ndarray) -> StartCheck:
                        if held else "the initial iterate's vertex is the certified optimum")
             return StartCheck(certified=plan, message=message)
         clear = plan
-    if clear is None and state.problem.settings.start.clear_start_final and (plan := state.candidate(z)).feasible:
+    # An uncertified vertex can cost more than the start itself: the final phase starts from the better one.
+    if state.problem.settings.start.clear_start_final and (plan := state.candidate(z)).feasible and (
+            clear is None or plan_order(plan.metrics) < plan_order(clear.metrics)):
         clear = plan
     return StartCheck(clear=clear)
 

@@ -150,7 +150,7 @@ class RunState:
     def vertex(self, z: np.ndarray) -> VertexPlan:
         """The vertex plan near QP iterate z and its certificate (`VertexSearch.plan`)."""
         states, controls = self.problem.from_z(z)
-        return self.problem.vertices.plan(states, controls, self.margin)
+        return self.problem.vertices.plan(states, controls, self.problem.settings.vertex.margin)
 
     def grow_if_close(self, z: np.ndarray) -> tuple[np.ndarray, bool]:
         """If pairs outside the pattern came close in z, the QP set up again with them (`grown_pattern`):

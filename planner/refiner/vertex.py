@@ -19,11 +19,14 @@ from math import comb
 from typing import NamedTuple
 
 import numpy as np
+import scipy.sparse as sp
+from highspy import _core
 
 from planner.dynamics import HorizonMaps, horizon_maps
 from planner.metrics import obstacle_distances, state_scale
 from planner.proximity import min_pair_distance
 from planner.refiner.finish import rollout
+from planner.refiner.polish import COLUMNWISE, HIGHS_OPTIONS, MINIMIZE
 from planner.refiner.settings import RefinerSettings, VertexSettings
 from planner.scenario import Scenario
 
@@ -188,11 +191,39 @@ class VertexSearch:
         tol = cfg.tol * s.u_max
         strict = self._lp_vertex_at(e, rhs, u, n_free, s.u_max - tol)
         near = (np.abs(u) >= s.u_max * (1 - cfg.near)) & (np.abs(u) < s.u_max - tol)
-        if strict[1] or not near.any():
-            return strict
-        # Controls near the bound, taken at it: a guess or a loose ADMM iterate rarely saturates exactly.
-        loose = self._lp_vertex_at(e, rhs, u, n_free, s.u_max * (1 - cfg.near))
-        return loose if loose[1] or strict[0] is None else strict
+        found = strict
+        if not strict[1] and near.any():
+            # Controls near the bound, taken at it: a guess or a loose ADMM iterate rarely saturates exactly.
+            loose = self._lp_vertex_at(e, rhs, u, n_free, s.u_max * (1 - cfg.near))
+            found = loose if loose[1] or strict[0] is None else strict
+        if found[1]:
+            return found
+        exact = self._exact_vertex(e, rhs, n_free)
+        return exact if exact[0] is not None else found
+
+    def _exact_vertex(self, e: np.ndarray, rhs: np.ndarray, n_free: int) -> tuple[np.ndarray | None, bool, np.ndarray | None]:
+        """The vertex of `_lp_vertex`'s LP (rows e u = rhs, |u| <= u_max) solved exactly by HiGHS's simplex, for
+        iterates whose burns miss the optimal support by more than the subsets and pivots reach (a control that
+        the vertex saturates, half-way to the bound in the iterate). Returns (controls or None, optimal,
+        multipliers of the rows after n_free or None), certified by `primer` as the subsets' are."""
+        s = self.scenario
+        a = np.hstack([e, -e]) * s.u_max  # columns w+ and w- in [0, 1]: u = u_max (w+ - w-)
+        n_cols = a.shape[1]
+        h = _core._Highs()
+        for option, value in HIGHS_OPTIONS.items():
+            h.setOptionValue(option, value)
+        h.setOptionValue("solver", "simplex")
+        csc = sp.csc_matrix(a)
+        h.passModel(n_cols, a.shape[0], csc.nnz, COLUMNWISE, MINIMIZE, 0.0, np.ones(n_cols), np.zeros(n_cols),
+                    np.ones(n_cols), rhs, rhs, csc.indptr.astype(np.int32), csc.indices.astype(np.int32), csc.data,
+                    np.zeros(n_cols, dtype=np.int32))
+        h.run()
+        if h.getModelStatus() != _core.HighsModelStatus.kOptimal:
+            return None, False, None
+        x = np.asarray(h.getSolution().col_value)
+        u = np.clip(x[: n_cols // 2] - x[n_cols // 2 :], -1.0, 1.0) * s.u_max
+        optimal, _, lam = primer(e, u, s.u_max, self.settings.tol * s.u_max, n_free)
+        return u, optimal, None if lam is None else lam[n_free:]
 
     def _lp_vertex_at(self, e: np.ndarray, rhs: np.ndarray, u: np.ndarray, n_free: int, bound: float
                       ) -> tuple[np.ndarray | None, bool, np.ndarray | None]:
@@ -281,9 +312,9 @@ def primer(g: np.ndarray, u: np.ndarray, u_max: float, tol: float, n_free: int |
 def vertex(scenario: Scenario, states: np.ndarray, controls: np.ndarray, settings: RefinerSettings | None = None,
            margin: float | None = None) -> VertexPlan:
     """The vertex plan near (states (N, T+1, nx), controls (N, T, nu)) and its certificate (`VertexSearch.plan`);
-    margin: relative margin on the obstacle distances (the settings' collision margin when None)."""
+    margin: relative margin on the obstacle distances (the settings' `VertexSettings.margin` when None)."""
     cfg = settings or RefinerSettings()
     scale = state_scale(scenario)
     search = VertexSearch(scenario, cfg.vertex, cfg.pattern.deep_fraction, horizon_maps(scenario), scale,
                           float(scale[0]))
-    return search.plan(states, controls, cfg.pattern.collision_margin if margin is None else margin)
+    return search.plan(states, controls, cfg.vertex.margin if margin is None else margin)

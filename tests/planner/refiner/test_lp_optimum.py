@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from planner import SolverStatus, refine, sample
-from planner.reference import lp_optimum
+from planner.reference import cvxpy_subproblem, lp_optimum
 from planner.refiner import rollout
 
 
@@ -60,3 +60,15 @@ def test_unreachable_goal_is_reported_infeasible_with_the_best_plan(one_agent):
     assert r.states.shape == (1, 11, 4) and np.all(np.abs(r.controls) <= s.u_max + 1e-12)
     # The nearest plan to the goal at rest is bang-bang: full thrust toward it, then full braking.
     np.testing.assert_allclose(r.controls[0, :, 0], [s.u_max] * 5 + [-s.u_max] * 5, rtol=1e-9)
+
+
+@pytest.mark.parametrize("seed", [10000, 10003, 10005])
+def test_converged_plan_around_an_obstacle_leaves_no_fuel_to_the_relinearized_lp(seed):
+    # A local optimum of the collision-avoiding problem is the optimum of the LP linearized at itself (the keep-out
+    # zone's tangent half-spaces at every step, no margin): cvxpy/Clarabel finds no cheaper plan there.
+    s = sample("di2d-1", seed)
+    r = refine(s)
+    assert r.status == SolverStatus.CONVERGED and r.metrics.feasible
+    rows = np.array([(0, 0, t) for t in range(1, s.horizon)])
+    lp_fuel, *_ = cvxpy_subproblem(s, r.states, np.zeros((0, 3)), rows, prox=0.0)
+    assert r.metrics.fuel <= lp_fuel * (1 + 1e-5)

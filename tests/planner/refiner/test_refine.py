@@ -6,8 +6,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from planner import RefinerSettings, Scenario, SolverStatus, evaluate, load_scenario, refine, sample, sample_swarm
-from planner.guesses import interpolation
+from planner import RefinerSettings, SolverStatus, evaluate, load_scenario, refine, sample, sample_swarm
 from planner.reference import cvxpy_subproblem
 from planner.refiner import LoopSettings, OsqpSettings
 
@@ -83,24 +82,20 @@ def test_a_start_at_a_kkt_point_with_the_obstacle_binding_is_certified_without_a
     assert warm.metrics.fuel == pytest.approx(cold.metrics.fuel, rel=1e-6)
     # A KKT point of the LP linearized at itself is that convex LP's optimum: check against cvxpy/Clarabel.
     rows = np.array([(0, 0, t) for t in range(1, s.horizon)])
-    ref_fuel, *_ = cvxpy_subproblem(s, warm.states, np.zeros((0, 3)), rows, prox=0.0, margin=1e-3)
+    ref_fuel, *_ = cvxpy_subproblem(s, warm.states, np.zeros((0, 3)), rows, prox=0.0)
     assert warm.metrics.fuel == pytest.approx(ref_fuel, rel=1e-6)
 
 
 def test_a_clear_start_goes_straight_to_the_final_phase():
-    s = sample("di2d-1", 0)
-    # A plan around an obstacle 30 % larger is clear here but touches nothing: no vertex of it is clear.
-    wide = s.model_dump()
-    wide["obstacles"][0]["radius"] *= 1.3
-    detour = refine(Scenario.model_validate(wide))
-    warm = refine(s, detour.states, detour.controls)
-    assert warm.message == "the start was clear: final phase only"
-    assert warm.history and all("final" in h.osqp_status for h in warm.history)  # no trust-region loop
+    # Ten agents' converged plan: clear, but with pairs near each other, so no vertex of it is certifiable (a
+    # pair that may bind couples two agents' LPs). It goes to the final phase, never to the trust-region loop.
+    s = sample("di2d-10", 3)
     cold = refine(s)
-    assert warm.metrics.feasible and warm.metrics.fuel <= cold.metrics.fuel * (1 + 1e-3)
-    # The straight line crosses the obstacle: not clear, so the loop runs.
-    line = refine(s, *interpolation(s))
-    assert line.metrics.feasible and not all("final" in h.osqp_status for h in line.history)
+    warm = refine(s, cold.states, cold.controls)
+    assert warm.message == "the start was clear: final phase only"
+    assert warm.history and all("final" in h.osqp_status or h.osqp_status.startswith("exact LP rounds")
+                                for h in warm.history)
+    assert warm.metrics.feasible and warm.metrics.fuel <= cold.metrics.fuel * (1 + 1e-9)
 
 
 def test_a_loop_whose_fuel_settles_with_slacks_left_hands_over_to_the_lp_rounds():

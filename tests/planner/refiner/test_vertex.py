@@ -57,9 +57,10 @@ def test_vertex_of_half_the_optimal_burns_is_the_cwh_optimum(seed):
     assert m.relative_violations.boundary <= 1e-9
 
 
-def test_vertex_pivots_find_the_lp_optimum_when_the_iterate_misses_a_burn():
+def test_vertex_search_finds_the_lp_optimum_when_the_iterate_misses_a_burn():
     # An iterate with the LP optimum's smallest burn nearly gone and seven large spurious burns: the largest
-    # controls do not hold the optimal support, and the primer vector must lead the search back to it.
+    # controls do not hold the optimal support. The primer vector leads the subset search back to it (pivots);
+    # without pivots the exact LP finds it.
     s = sample("pro-1", 0)
     lp_fuel, u_opt = lp_optimum(s)
     u = np.asarray(u_opt, float).reshape(1, -1)
@@ -67,11 +68,10 @@ def test_vertex_pivots_find_the_lp_optimum_when_the_iterate_misses_a_burn():
     u[0, burns[np.argmin(np.abs(u[0, burns]))]] *= 1e-3
     coasts = np.flatnonzero((np.abs(u[0]) <= 1e-9) & (np.arange(u.size) % 3 != 2))  # in-plane axes
     u[0, np.random.default_rng(0).choice(coasts, 7, replace=False)] = 0.2 * s.u_max
-    for pivots, expect_optimal in ((0, False), (8, True)):
+    for pivots in (0, 8):
         v = vertex(s, *rollout(s, u), RefinerSettings(vertex=VertexSettings(pivots=pivots)))
-        fuel = evaluate(s, *v.plan).fuel
-        assert v.certified == expect_optimal
-        assert (fuel == pytest.approx(lp_fuel, rel=1e-9)) == expect_optimal
+        assert v.certified
+        assert evaluate(s, *v.plan).fuel == pytest.approx(lp_fuel, rel=1e-9)
 
 
 def test_vertex_search_stops_at_two_overlapping_agents():
@@ -103,8 +103,22 @@ def test_vertex_with_an_obstacle_held_tight_is_the_linearized_lp_optimum():
     # A KKT point of the LP linearized at itself is that convex LP's optimum: check against cvxpy/Clarabel.
     rows = np.array([(0, 0, t) for t in range(1, s.horizon)])
     ref_fuel, *_ = cvxpy_subproblem(s, v.plan[0], np.zeros((0, 3)), rows, prox=0.0,
-                                    margin=RefinerSettings().pattern.collision_margin)
+                                    margin=RefinerSettings().vertex.margin)
     assert m.fuel == pytest.approx(ref_fuel, rel=1e-6)
+
+
+@pytest.mark.parametrize("goal", [[1.5, 1.2, 0, 0], [1.8, -1.0, 0, 0]])
+def test_vertex_of_an_iterate_half_way_to_the_bound_is_the_lp_optimum(one_agent, goal):
+    # The optimum of a long transfer saturates four to six controls. Halfway between it and the minimum-energy
+    # plan (a burn at every step) those controls sit near half the bound, and no subset of the iterate's largest
+    # controls holds an admissible vertex; the exact LP does, and the primer vector certifies it.
+    s = one_agent(goal)
+    lp_fuel, u_opt = lp_optimum(s)
+    u = 0.5 * np.asarray(u_opt, float).reshape(1, -1) + 0.5 * min_energy(s)[1].reshape(1, -1)
+    v = vertex(s, *rollout(s, u))
+    assert v.certified and not v.held_tight
+    m = evaluate(s, *v.plan)
+    assert m.feasible and m.fuel == pytest.approx(lp_fuel, rel=1e-9)
 
 
 def test_best_subset_is_the_least_fuel_exact_solution_on_its_support():
