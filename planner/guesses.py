@@ -398,12 +398,14 @@ def network_guess(scenario: Scenario, model_dir: str | Path | None = None, model
     return Guess("mlp", m.family, m.name, states, controls, metrics, (time.perf_counter() - t0) * 1e3)
 
 
-def _breaks_dynamics(scenario: Scenario, states: np.ndarray, controls: np.ndarray) -> bool:
-    """Whether a plan's dynamics residual alone makes it infeasible, measured as `planner.metrics.evaluate`
-    measures it (relative to the state scale): a feasible plan then beats it by `rank` whatever its other
-    metrics, so the straight line (a rest-to-rest line breaks the dynamics) need not be evaluated in full."""
+def _line_dynamics(scenario: Scenario, states: np.ndarray, controls: np.ndarray) -> float:
+    """The largest relative dynamics residual of a plan, measured as `planner.metrics.evaluate` measures it
+    (relative to the state scale): a lower bound on its largest relative violation, so a plan whose own largest
+    relative violation is below it (or a feasible plan, when it exceeds the tolerance) beats it by `rank`
+    whatever its other metrics. A rest-to-rest straight line breaks the dynamics, so it need not be evaluated
+    in full."""
     residual = dynamics_residual(scenario, states, controls)
-    return bool((residual / state_scale(scenario)).max(initial=0.0) > FEASIBILITY_TOL)
+    return float((residual / state_scale(scenario)).max(initial=0.0))
 
 
 def guess(scenario: Scenario, model_dir: str | Path | None = None, model: str | None = None) -> Guess:
@@ -415,8 +417,9 @@ def guess(scenario: Scenario, model_dir: str | Path | None = None, model: str | 
         return g
     with single_thread():
         states, controls = interpolation(scenario)
-        if g.metrics.feasible and _breaks_dynamics(scenario, states, controls):  # the network's plan wins by rank
-            g.latency_ms = (time.perf_counter() - t0) * 1e3
+        line = _line_dynamics(scenario, states, controls)
+        if line > FEASIBILITY_TOL and (g.metrics.feasible or g.metrics.relative_violations.max() < line):
+            g.latency_ms = (time.perf_counter() - t0) * 1e3  # the network's plan wins by rank
             return g
         metrics = evaluate(scenario, states, controls)
     if why := better(g.metrics, metrics):

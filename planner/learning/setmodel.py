@@ -161,7 +161,7 @@ def dynamics_layer(scenario: Scenario, frame: Frame, w_knots: np.ndarray, unit: 
     d, t, nu = scenario.dim, scenario.horizon, scenario.nu
     m, n = w_knots.shape[:2]
     scale = control_unit(scenario, frame, unit)  # w -> controls in frame units
-    u = np.einsum("tk,mnkj->mntj", knot_matrix(t, w_knots.shape[2]), w_knots).reshape(m, n, t * nu) * scale
+    u = np.matmul(knot_matrix(t, w_knots.shape[2]), w_knots).reshape(m, n, t * nu) * scale  # knots -> steps
     x0 = frame.states_in(scenario.starts, d)
     xt = frame.states_in(scenario.goals, d)
     u = np.concatenate([x0, xt], axis=1) @ k_me.T + u @ proj.T
@@ -254,6 +254,17 @@ class SetModel:
         att = _softmax(q @ k / math.sqrt(dh))  # (heads, n, m)
         return self._linear(f"{prefix}.o", (att @ v).transpose(1, 0, 2).reshape(n, h))
 
+    def _cross_attention(self, block: str, h: np.ndarray, o: np.ndarray) -> np.ndarray:
+        """Block's attention of the agents h (N, H) over the obstacle tokens o (K + 1, H). With the null token alone
+        (no obstacles) every softmax weight is 1, whatever the queries: each agent gets that token's value."""
+        prefix = f"{block}.cross_attn"
+        if len(o) > 1:
+            return self._attention(prefix, self._ln(f"{block}.ln_cross", h), o)
+        w, b = self._w[f"{prefix}.qkv"]
+        n, hidden = h.shape
+        value = (o @ w[:, hidden:] + b[hidden:])[:, hidden:]  # (1, H), as `_attention` computes it
+        return self._linear(f"{prefix}.o", np.repeat(value, n, axis=0))  # the same product, so the same digits
+
     def raw(self, agents: np.ndarray, obstacles: np.ndarray) -> np.ndarray:
         """Tokens (N, F_a), (K, F_o) -> candidate knots w (M, N, K_knots, nu)."""
         a = self.arch
@@ -265,7 +276,7 @@ class SetModel:
         for b in range(a["layers"]):
             x = self._ln(f"blocks.{b}.ln_self", h)
             h = h + self._attention(f"blocks.{b}.self_attn", x)
-            h = h + self._attention(f"blocks.{b}.cross_attn", self._ln(f"blocks.{b}.ln_cross", h), o)
+            h = h + self._cross_attention(f"blocks.{b}", h, o)
             h = h + self._mlp(f"blocks.{b}.ffn", self._ln(f"blocks.{b}.ln_ffn", h))
         out = self._mlp("head", self._ln("ln_head", h))
         n = len(agents)
