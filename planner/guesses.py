@@ -28,6 +28,7 @@ import contextlib
 import threading
 import time
 from dataclasses import asdict, dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +38,7 @@ from planner.metrics import FEASIBILITY_TOL, Metrics, dynamics_residual, evaluat
 from planner.scenario import Scenario
 
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parent / "models"  # package data: ships with the package
+ROOTS_CACHED = 64  # absolute model folders whose resolved path is kept: a process uses one or two
 SIGNATURE_RTOL = 1e-9  # dt and mean motion within this (relative) match: values written back from JSON still do
 GENERAL_FINISHED = 1  # a general model's candidates finished and evaluated exactly, best by candidate_order first:
 # its first is nearly always the best of all by the exact metrics, and each one more costs a full evaluation
@@ -130,6 +132,20 @@ def single_thread():
     return _THREADPOOLS.limit(limits=1, user_api="blas")
 
 
+@lru_cache(maxsize=ROOTS_CACHED)
+def _resolved(path: Path) -> Path:
+    return path.resolve()
+
+
+def _model_root(model_dir: str | Path | None) -> Path:
+    """model_dir resolved: the default and absolute paths once each (a resolve is a few system calls, on every
+    guess), a relative one at each call, against the working directory of the moment."""
+    if model_dir is None:
+        return DEFAULT_MODEL_DIR
+    path = Path(model_dir)
+    return _resolved(path) if path.is_absolute() else path.resolve()
+
+
 def load_models(model_dir: str | Path | None = None, reload: bool = False) -> list:
     """All models under model_dir (each a folder with card.json + model.safetensors), loaded once and cached.
 
@@ -141,7 +157,7 @@ def load_models(model_dir: str | Path | None = None, reload: bool = False) -> li
     from planner.learning import setmodel
     from planner.learning.model import CARD, WEIGHTS, load
 
-    root = DEFAULT_MODEL_DIR if model_dir is None else Path(model_dir).resolve()  # the default: resolved once
+    root = _model_root(model_dir)
     key = str(root)
     with _LOCK:
         if reload or key not in _CACHE:
