@@ -146,8 +146,10 @@ def polish_rounds(state: RunState, start: Candidate, first_round_s: float = 0.0)
     p = state.problem
     # An LP that outlasts its estimate is cut at the promise, less room to score its plan.
     lp_deadline = None if state.promise is None else state.return_by()
+    # Watched, each round's better plan is offered as it is found: the first feasible one may be the first round's.
+    offer = (lambda states, controls, metrics: state.offer(Candidate(states, controls, metrics))) if state.watched else None
     result = polish_plan(p.scenario, start.states, start.controls, rounds=p.settings.final.lp_rounds,
-                         deadline=state.deadline, first_round_s=first_round_s, lp_deadline=lp_deadline)
+                         deadline=state.deadline, first_round_s=first_round_s, lp_deadline=lp_deadline, on_plan=offer)
     if result.cut or state.past_deadline():
         state.late = True  # the rounds stopped at the deadline
     state.unsettled = state.unsettled or result.capped
@@ -157,6 +159,16 @@ def polish_rounds(state: RunState, start: Candidate, first_round_s: float = 0.0)
     if result.states is not None:
         candidates.append(state.offer(Candidate.of(p.scenario, result.states, result.controls)))
     return candidates if any(c.feasible for c in candidates) else []
+
+
+def coarse_finish(state: RunState) -> list[Candidate]:
+    """A swarm started on the coarse grid (`RunState.coarse_plan`), finished by the exact LP rounds from that plan
+    without a fine SCP loop (`StartSettings.coarse_lp`): the coarse plan is exact on the fine grid but crosses
+    pairs between its knots, which the first LP's half-spaces separate. Returns the candidates (the coarse plan
+    first), empty when the rounds found no feasible plan."""
+    p = state.problem
+    start = state.offer(Candidate.of(p.scenario, *state.coarse_plan))
+    return polish_rounds(state, start)
 
 
 def sequential_finish(state: RunState, plan: Candidate) -> list[Candidate]:

@@ -21,6 +21,7 @@ Centres nearly coincident (a deep crossing) have no direction to take a normal a
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,6 +63,8 @@ COLUMNWISE, MINIMIZE = 1, 1  # HiGHS's codes for a column-wise matrix and for mi
 # HiGHS's primal simplex for warm starts: a relinearized LP moves every row, so the last basis is neither primal nor
 # dual feasible, and the primal simplex repairs it in far less time than the dual (bench/results/lp_primal.json)
 PRIMAL_SIMPLEX = 4
+
+PlanCallback = Callable[[np.ndarray, np.ndarray, Metrics], None]  # (states, controls, metrics) of a plan found
 
 
 @dataclass(frozen=True)
@@ -307,7 +310,8 @@ def lp_buffer(scenario: Scenario) -> float:
 
 def polish_plan(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *, rounds: int = ROUNDS,
                 buffer: float | None = None, margin: float = HALF_SPACE_MARGIN, deadline: float | None = None,
-                first_round_s: float = 0.0, lp_deadline: float | None = None) -> PolishResult:
+                first_round_s: float = 0.0, lp_deadline: float | None = None,
+                on_plan: PlanCallback | None = None) -> PolishResult:
     """Polish the plan (states (N, T+1, nx), controls (N, T, nu)): linearize its half-spaces (pairs within
     (1 + buffer) d; None: `lp_buffer`), solve that LP exactly, and repeat at the new plan up to `rounds` times while the fuel
     drops: a round that lowers it by less than FUEL_DECREASE is discarded, one that lowers it by less than
@@ -316,7 +320,8 @@ def polish_plan(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *,
     (status "time_limit" when none did). lp_deadline: a reading at which a running LP is cut (HiGHS's own time
     limit; the round then fails and the best plan so far stands); None: LPs run to the end. A round's plan
     replaces the one before only when it is feasible by `evaluate` and has less fuel (any feasible plan
-    replaces an infeasible given one). See `PolishResult`."""
+    replaces an infeasible given one), and then goes to on_plan (states, controls, metrics) as it is found.
+    See `PolishResult`."""
     buffer = lp_buffer(scenario) if buffer is None else buffer
     lp = FuelLP(scenario)
     lp.stop_at = lp_deadline
@@ -349,6 +354,8 @@ def polish_plan(scenario: Scenario, states: np.ndarray, controls: np.ndarray, *,
         settled = best_metrics.feasible and drop < SETTLED
         best, best_metrics, base = (new_states, new_controls), metrics, new_states
         done, status = done + 1, "polished"
+        if on_plan is not None:
+            on_plan(new_states, new_controls, metrics)
         if settled:
             break
         capped = True

@@ -8,7 +8,7 @@ from functools import partial
 
 import numpy as np
 
-from planner.refiner.final import best_candidate, final_phase, sequential_finish
+from planner.refiner.final import best_candidate, coarse_finish, final_phase, sequential_finish
 from planner.refiner.groups import refine_groups, unsplit
 from planner.refiner.loop import scp_loop
 from planner.refiner.pattern import initial_pattern
@@ -91,6 +91,11 @@ def _run(problem: Problem, states: np.ndarray | None, controls: np.ndarray | Non
     elif not problem.convex:
         coarse_refine = refine if should_stop is None else partial(refine, should_stop=should_stop)
         z = first_iterate(state, z, np.asarray(states, float) if warm else None, coarse_refine)
+        if state.coarse_plan is not None and problem.exact_final and cfg.start.coarse_lp:
+            candidates = coarse_finish(state)
+            if candidates:
+                status, message = _settled(state, SolverStatus.CONVERGED, "coarse plan and exact LP rounds")
+                return _result(state, status, message, candidates, t_start, time.perf_counter() - t_start, 0.0, warm)
         if not state.fits(state.qp.setup_estimate(initial_pattern(problem, z))):  # no setup that would end late
             t_setup = time.perf_counter() - t_start
             return _result(state, SolverStatus.TIME_LIMIT, state.stop_message(), [state.candidate(z)], t_start,

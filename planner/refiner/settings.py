@@ -17,6 +17,9 @@ class StartSettings:
     coarse_factor: int = 5  # long horizons start from the plan on a grid this many times coarser ...
     coarse_min_steps: int = 10  # ... when that grid still has this many steps (fewer say little about the fine plan)
     coarse_portfolio: bool = True  # a warm start also solves the cold coarse problem: a guess can lead to a worse optimum
+    # A swarm started on the coarse grid goes from the coarse plan (on the fine grid) straight to the exact LP rounds,
+    # when they find a feasible plan: the fine SCP loop and its setups only repeat the coarse one's work.
+    coarse_lp: bool = True
     # A cold double-integrator swarm of at least this many agents under a time limit (or watched) first builds the
     # sequential plan (`planner.refiner.sequential`): feasible within seconds, the run's answer if the SCP loop
     # has none by the deadline. Its fuel is well above the loop's, so unwatched runs skip it; below 100 agents

@@ -132,6 +132,7 @@ def first_iterate(state: RunState, z: np.ndarray, states: np.ndarray | None, ref
                                              f"coarse start from {origin}: T={coarse.controls.shape[1]}, "
                                              f"{coarse.iterations} iterations, {coarse.status.value}"))
         plan = rollout(state.problem.scenario, u, state.problem.maps)  # exact on the fine grid
+        state.coarse_plan = plan
         if state.watched:
             state.offer(Candidate.of(state.problem.scenario, *plan))
         return state.problem.to_z(*plan)

@@ -6,6 +6,7 @@ import pytest
 
 from planner import RefinerSettings, Scenario, SolverStatus, refine, sample
 from planner.guesses import guess, min_energy
+from planner.reference import close_pairs, cvxpy_subproblem
 from planner.refiner import StartSettings, rollout
 from tests.cases import TEST_DATA
 
@@ -35,13 +36,40 @@ def test_a_coarse_factor_of_one_turns_the_coarse_stage_off(pro10_four):
     assert r.metrics.feasible and not r.history[0].osqp_status.startswith("coarse")
 
 
+def test_a_coarse_started_swarm_goes_from_the_coarse_plan_straight_to_the_lp_rounds(pro10_four):
+    s = pro10_four
+    r = refine(s)
+    assert r.status == SolverStatus.CONVERGED and r.message == "coarse plan and exact LP rounds" and r.metrics.feasible
+    assert [h.osqp_status.split(":")[0] for h in r.history] == ["coarse start from the straight line", "exact LP rounds"]
+    # A local optimum: the fuel LP linearized at the plan (pairs within 1.5 d, no margin; cvxpy and Clarabel)
+    # finds no plan with less fuel.
+    pairs, obstacles = close_pairs(s, r.states, 1.5)
+    assert len(pairs)  # the pairs bind
+    lp_fuel, *_ = cvxpy_subproblem(s, r.states, pairs, obstacles, prox=0.0)
+    assert r.metrics.fuel <= lp_fuel * (1 + 1e-6)
+    # The fine SCP loop (the setting off) reaches no less fuel, with more setups.
+    loop = refine(s, settings=RefinerSettings(start=StartSettings(coarse_lp=False)))
+    assert loop.metrics.feasible and r.metrics.fuel <= loop.metrics.fuel * (1 + 1e-4)
+    assert r.setups < loop.setups
+
+
+def test_a_watched_run_gets_the_first_lp_rounds_plan_as_soon_as_it_is_found(pro10_four):
+    seen = []
+    r = refine(pro10_four, on_feasible=lambda states, controls, metrics: seen.append(metrics.fuel))
+    assert r.history[-1].osqp_status.startswith("exact LP rounds") and not r.history[-1].osqp_status.startswith(
+        "exact LP rounds: 1 ")
+    assert len(seen) == 1 and seen[0] > r.metrics.fuel  # the first round's plan, not the last one's
+    assert r.timings["first_feasible_s"] < r.timings["total_s"]
+
+
 def test_a_long_horizon_warm_start_is_refined_first_on_the_coarse_grid(pro10_four):
     s = pro10_four
     cold = refine(s)
     # (A clear start would go straight to the final phase; this checks the path of starts that are not.)
     r = refine(s, cold.states, cold.controls, settings=RefinerSettings(start=StartSettings(clear_start_final=False)))
     assert r.warm_started and r.status == SolverStatus.CONVERGED and r.metrics.feasible
-    assert r.history[0].osqp_status.startswith("coarse start from the start: T=20")
+    # Its coarse plan from the start or the cold one, whichever has less fuel (the portfolio, below).
+    assert r.history[0].osqp_status.startswith("coarse start from the ") and ": T=20" in r.history[0].osqp_status
     assert r.metrics.fuel <= cold.metrics.fuel * 1.005
 
 
@@ -71,6 +99,6 @@ def test_a_long_horizon_warm_start_keeps_the_better_of_its_own_and_the_cold_coar
     # Both coarse solves count, whichever plan was kept.
     assert r.history[0].osqp_iterations == own.osqp_iterations + cold.osqp_iterations
     assert r.osqp_iterations == sum(h.osqp_iterations for h in r.history)
-    assert r.setups >= own.setups + cold.setups + 1
+    assert r.setups >= own.setups + cold.setups
     off = refine(s, *start, settings=RefinerSettings(start=StartSettings(coarse_portfolio=False)))
     assert off.history[0].fuel == pytest.approx(own.metrics.fuel, rel=1e-12)
