@@ -430,6 +430,28 @@ def table_time_limit() -> str:
     return _table(header, rows) + "\n" + _sources([_source(path, doc)]) + "\n"
 
 
+def table_accuracy() -> str:
+    path = RESULTS / "accuracy.json"
+    doc = _load(path)
+    if not doc or not doc.get("families"):
+        return _missing(path, "`python bench/accuracy.py`")
+    rows = []
+    for family, starts in doc["families"].items():
+        for start in ("cold", "warm"):
+            row = starts.get(start) or {}
+            if not row.get("instances"):
+                continue
+            rows.append([family, start, f"{row['converged']}/{row['instances']}",
+                         f"{row['within_target']}/{row['converged']}", _g(row["reduction_median"], 2),
+                         _g(row["reduction_max"], 2), _g(row["max_rel_violation"], 2),
+                         _ms(row["refine_s_median"]), _ms(row["check_s_median"])])
+    header = ["family", "start", "converged", f"within {_g(doc['target'])} of the check", "fuel left, median",
+              "fuel left, largest", "largest relative violation", "refine, median ms", "check, median ms"]
+    note = (f"Fuel left: the check's fuel reduction relative to the converged plan's (the fuel LP relinearized at the plan, "
+            f"{doc['iterations']} linearizations, {doc['solver']} through cvxpy). {doc.get('note', '')}\n\n")
+    return _table(header, rows) + "\n" + note + _sources([_source(path, doc)]) + "\n"
+
+
 def _groups_cell(variant: dict[str, Any]) -> str:
     """Median seconds, then feasible/runs, of one bench/groups.py variant."""
     return f"{_g(variant['wall_s'])} ({variant['feasible']}/{variant['runs']})"
@@ -494,6 +516,7 @@ TABLES: dict[str, Callable[[], str]] = {
     "soak": table_soak,
     "scale": table_scale,
     "time-limit": table_time_limit,
+    "accuracy": table_accuracy,
     "groups": table_groups,
     **{name: _learned_table(*spec) for name, spec in LEARNED_TABLES.items()},
 }
