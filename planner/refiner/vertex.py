@@ -8,7 +8,8 @@ pivots like the simplex method where the primer vector asks for other burns, and
 certificate (`primer`) is the LP's optimality conditions: multipliers lam, free on the terminal rows and >= 0
 on the half-spaces, whose primer vector is sign(u) on the burns, at most 1 in size on the coasts and at least
 1 with u's sign where u is saturated. ADMM leaves a tail of tiny burns and OSQP's polishing often fails on
-these degenerate LPs; the vertex removes the tail.
+these degenerate LPs; the vertex removes the tail. Where no subset gives a certified vertex (the iterate has a
+control half-way to the bound that the vertex saturates), HiGHS's simplex solves the same LP exactly.
 """
 
 from __future__ import annotations
