@@ -158,12 +158,16 @@ class _Swarm:
             data.append(g.ravel())
         rows, cols, data = (np.concatenate(x) for x in (rows, cols, data))
         keep = data != 0.0
-        m = sp.csr_matrix((data[keep] * s.u_max, (rows[keep], cols[keep])), shape=(n_rows + n_b * s.nx, n_b * n_u))
-        slack = sp.vstack([sp.identity(n_rows, format="csr"), sp.csr_matrix((n_b * s.nx, n_rows))])
-        a = sp.hstack([m, -m, slack], format="csc")
-        eq_rhs = ((s.goals[block] - s.starts[block] @ self.maps.a_t.T) / self.scale).ravel()
+        rows, cols, data = rows[keep], cols[keep], data[keep] * s.u_max
+        # Columns w+ and w- (u = u_max (w+ - w-)), then one slack per half-space row: [M, -M, I; 0], built at once.
         n_w = 2 * n_b * n_u
         n_cols = n_w + n_rows
+        slack_rows = np.arange(n_rows)
+        a = sp.csc_matrix((np.concatenate([data, -data, np.ones(n_rows)]),
+                           (np.concatenate([rows, rows, slack_rows]),
+                            np.concatenate([cols, cols + n_b * n_u, n_w + slack_rows]))),
+                          shape=(n_rows + n_b * s.nx, n_cols))
+        eq_rhs = ((s.goals[block] - s.starts[block] @ self.maps.a_t.T) / self.scale).ravel()
         cost = np.concatenate([np.ones(n_w), np.full(n_rows, PENALTY)])
         upper_col = np.concatenate([np.ones(n_w), np.full(n_rows, np.inf)])
         lower = np.concatenate([rhs, eq_rhs])
