@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from planner.dynamics import discrete
-from planner.proximity import min_pair_distance
+from planner.proximity import lengths, min_pair_distance
 from planner.scenario import Scenario
 
 FEASIBILITY_TOL = 1e-6
@@ -60,7 +60,7 @@ class Metrics:
 def pair_distances(positions: np.ndarray) -> np.ndarray:
     """positions (N, T+1, d) -> (N, N, T+1) center distances; the diagonal is +inf."""
     diff = positions[:, None] - positions[None, :]
-    dist = np.linalg.norm(diff, axis=-1)
+    dist = lengths(diff)
     n = positions.shape[0]
     dist[np.arange(n), np.arange(n)] = np.inf
     return dist
@@ -69,7 +69,7 @@ def pair_distances(positions: np.ndarray) -> np.ndarray:
 def obstacle_distances(scenario: Scenario, positions: np.ndarray) -> np.ndarray:
     """positions (N, T+1, d) -> (N, M, T+1) distances from agents to obstacle centers."""
     diff = positions[:, None] - scenario.obstacle_centers[None, :, None, :]
-    return np.linalg.norm(diff, axis=-1)
+    return lengths(diff)
 
 
 def dynamics_residual(scenario: Scenario, states: np.ndarray, controls: np.ndarray) -> np.ndarray:

@@ -18,6 +18,16 @@ from scipy.spatial import cKDTree
 DENSE_PAIR_STEPS = 25_000
 
 
+def lengths(vectors: np.ndarray) -> np.ndarray:
+    """(...,) Euclidean lengths of vectors (..., d): `np.linalg.norm(vectors, axis=-1)` to the last digit (the same
+    products, summed in the same order), several times faster on the short last axis of positions (d = 2 or 3),
+    where numpy's reduction over an axis of two or three elements dominates the distance queries."""
+    squares = vectors[..., 0] * vectors[..., 0]
+    for k in range(1, vectors.shape[-1]):
+        squares = squares + vectors[..., k] * vectors[..., k]
+    return np.sqrt(squares)
+
+
 def _dense(n: int, steps: int) -> bool:
     return n * (n - 1) // 2 * steps <= DENSE_PAIR_STEPS
 
@@ -41,14 +51,14 @@ def near_pairs(positions: np.ndarray, radius: float) -> tuple[np.ndarray, np.nda
         return empty, empty, empty, np.zeros(0)
     if _dense(n, steps):
         iu, ju = _pairs(n)
-        dist = np.linalg.norm(positions[iu] - positions[ju], axis=-1)  # (P, S)
+        dist = lengths(positions[iu] - positions[ju])  # (P, S)
         p, t = np.nonzero(dist < radius)
         return iu[p], ju[p], t, dist[p, t]
     chunks = []
     for t in range(steps):
         pts = positions[:, t]
         ij = cKDTree(pts).query_pairs(radius, output_type="ndarray")  # i < j, distances up to radius
-        dist = np.linalg.norm(pts[ij[:, 0]] - pts[ij[:, 1]], axis=-1)
+        dist = lengths(pts[ij[:, 0]] - pts[ij[:, 1]])
         keep = dist < radius
         chunks.append((ij[keep, 0], ij[keep, 1], np.full(int(keep.sum()), t), dist[keep]))
     i, j, t, dist = (np.concatenate(c) for c in zip(*chunks, strict=True))
@@ -61,7 +71,7 @@ def min_pair_distance(positions: np.ndarray) -> float:
     n, steps = positions.shape[:2]
     if _dense(n, steps):
         iu, ju = _pairs(n)
-        return float(np.linalg.norm(positions[iu] - positions[ju], axis=-1).min())
+        return float(lengths(positions[iu] - positions[ju]).min())
     best = np.inf
     for t in range(steps):
         dist, _ = cKDTree(positions[:, t]).query(positions[:, t], k=2)

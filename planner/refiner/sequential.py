@@ -30,7 +30,7 @@ from scipy.sparse.csgraph import connected_components
 
 from planner.dynamics import horizon_maps
 from planner.metrics import Metrics, evaluate, state_scale
-from planner.proximity import near_pairs
+from planner.proximity import lengths, near_pairs
 from planner.refiner.pattern import HEAD_ON, offset_normals
 from planner.refiner.polish import COLUMNWISE, HIGHS_OPTIONS, LP_MIN_TIME_S, MINIMIZE
 from planner.refiner.state import StopCheck
@@ -103,7 +103,7 @@ class _Swarm:
         s = self.s
         others = np.flatnonzero(active)
         inner = self.pos[:, 1:-1]
-        dist = np.linalg.norm(inner[block][:, None] - inner[others][None], axis=-1)  # (B, M, T-1)
+        dist = lengths(inner[block][:, None] - inner[others][None])  # (B, M, T-1)
         b, m, t = np.nonzero(dist < factor * s.agent_separation)
         i, j = block[b], others[m]
         in_block = np.isin(j, block)
@@ -111,7 +111,7 @@ class _Swarm:
         pairs = np.column_stack([i[keep], j[keep], t[keep] + 1])
         obstacles = np.zeros((0, 3), dtype=int)
         if s.n_obstacles:
-            d_obs = np.linalg.norm(inner[block][:, None] - s.obstacle_centers[None, :, None], axis=-1)  # (B, M, T-1)
+            d_obs = lengths(inner[block][:, None] - s.obstacle_centers[None, :, None])  # (B, M, T-1)
             b, m, t = np.nonzero(d_obs < factor * s.obstacle_separation[None, :, None])
             obstacles = np.column_stack([block[b], m, t + 1])
         return pairs, obstacles
@@ -229,7 +229,7 @@ class _Swarm:
         i, j, _, _ = near_pairs(self.pos[:, 1:-1], s.agent_separation)
         rows = [np.column_stack([i, j])]
         if s.n_obstacles:
-            dist = np.linalg.norm(self.pos[:, None, 1:-1] - s.obstacle_centers[None, :, None], axis=-1)
+            dist = lengths(self.pos[:, None, 1:-1] - s.obstacle_centers[None, :, None])
             hit = np.flatnonzero((dist < s.obstacle_separation[None, :, None]).any(axis=(1, 2)))
             rows.append(np.column_stack([hit, np.full(len(hit), -1)]))
         return np.unique(np.concatenate(rows).reshape(-1, 2), axis=0)
@@ -238,7 +238,7 @@ class _Swarm:
         """members (B,) and up to count - B other agents, those passing nearest to a member at some step first."""
         if len(members) >= count:
             return members[:count]
-        gap = np.linalg.norm(self.pos[members][:, None, 1:-1] - self.pos[None, :, 1:-1], axis=-1).min(axis=(0, 2))
+        gap = lengths(self.pos[members][:, None, 1:-1] - self.pos[None, :, 1:-1]).min(axis=(0, 2))
         gap[members] = -1.0  # the members themselves first
         return np.sort(np.argsort(gap, kind="stable")[:count])
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from planner.proximity import DENSE_PAIR_STEPS, min_pair_distance, near_pairs
+from planner.proximity import DENSE_PAIR_STEPS, lengths, min_pair_distance, near_pairs
 
 
 def brute_force(positions: np.ndarray, radius: float) -> list[tuple[int, int, int]]:
@@ -41,3 +41,13 @@ def test_min_pair_distance_is_the_closest_approach_of_any_two_agents(n):
 def test_no_pairs_in_a_swarm_of_one():
     i, j, t, dist = near_pairs(np.zeros((1, 4, 2)), 1.0)
     assert i.size == j.size == t.size == dist.size == 0
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_lengths_are_numpys_norms_to_the_last_digit(dim):
+    # The distance queries rely on it: a pair exactly at a threshold must fall on the same side as with np.linalg.norm.
+    rng = np.random.default_rng(dim)
+    vectors = rng.normal(size=(7, 40, 11, dim)) * rng.uniform(1e-3, 1e3, size=(7, 1, 1, 1))
+    assert np.array_equal(lengths(vectors), np.linalg.norm(vectors, axis=-1))
+    view = vectors.transpose(1, 0, 2, 3)[:, ::2]  # not contiguous
+    assert np.array_equal(lengths(view), np.linalg.norm(view, axis=-1))
