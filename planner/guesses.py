@@ -358,7 +358,7 @@ def candidate_order(scenario: Scenario, states: np.ndarray, controls: np.ndarray
     A candidate meets the dynamics and boundary states already, and finishing changes one whose controls are
     within u_max little, so this orders candidates much as their finished plans' exact metrics do, at a
     fraction of the cost (one proximity query for all candidates)."""
-    from planner.proximity import near_pairs
+    from planner.proximity import lengths, near_pairs
 
     s = scenario
     m, n, steps = states.shape[:3]
@@ -368,7 +368,7 @@ def candidate_order(scenario: Scenario, states: np.ndarray, controls: np.ndarray
         i, j, t, dist = near_pairs(pos.transpose(1, 0, 2, 3).reshape(n, m * steps, s.dim), s.agent_separation)
         np.maximum.at(shortfall, t // steps, 1.0 - dist / s.agent_separation)
     if s.n_obstacles:
-        dist = np.linalg.norm(pos[:, :, None] - s.obstacle_centers[None, None, :, None], axis=-1)  # (M, N, K, T+1)
+        dist = lengths(pos[:, :, None] - s.obstacle_centers[None, None, :, None])  # (M, N, K, T+1)
         need = s.obstacle_separation[None, None, :, None]
         shortfall = np.maximum(shortfall, (1.0 - dist / need).max(axis=(1, 2, 3)))
     shortfall[shortfall <= FEASIBILITY_TOL] = 0.0
@@ -400,17 +400,21 @@ def network_guess(scenario: Scenario, model_dir: str | Path | None = None, model
     """The served model's finished plan, not compared with the straight line: what the network itself gives,
     for studies of it (the report, benchmarks); the straight line, with its `reason`, where no model serves
     the scenario. `guess` is this plus the comparison."""
-    t0 = time.perf_counter()
+    with single_thread():
+        return _network_guess(scenario, model_dir, model, time.perf_counter())
+
+
+def _network_guess(scenario: Scenario, model_dir: str | Path | None, model: str | None, t0: float) -> Guess:
+    """`network_guess`, its BLAS already held to one thread; t0: when the guess began."""
     m, why = choose_model(scenario, model_dir, model)
     if m is None:
         lead = f"no model named {model!r} matches" if model else "no model covers this scenario"
         return _line(scenario, t0, why, f"{lead}: {why}; straight-line interpolation")
-    with single_thread():
-        if is_general(m):
-            states, controls, metrics = _general_plan(m, scenario)
-        else:
-            states, controls = _network_plan(m, scenario)
-            metrics = evaluate(scenario, states, controls)
+    if is_general(m):
+        states, controls, metrics = _general_plan(m, scenario)
+    else:
+        states, controls = _network_plan(m, scenario)
+        metrics = evaluate(scenario, states, controls)
     return Guess("mlp", m.family, m.name, states, controls, metrics, (time.perf_counter() - t0) * 1e3)
 
 
@@ -428,10 +432,10 @@ def guess(scenario: Scenario, model_dir: str | Path | None = None, model: str | 
     """The learned guess for `scenario` when a model serves it and its finished plan is at least as good as the
     straight line by `rank`; else the straight line, with `reason` saying why."""
     t0 = time.perf_counter()
-    g = network_guess(scenario, model_dir, model)
-    if g.source != "mlp":
-        return g
-    with single_thread():
+    with single_thread():  # once for the network and the comparison
+        g = _network_guess(scenario, model_dir, model, t0)
+        if g.source != "mlp":
+            return g
         states, controls = interpolation(scenario)
         line = _line_dynamics(scenario, states, controls)
         if line > FEASIBILITY_TOL and (g.metrics.feasible or g.metrics.relative_violations.max() < line):
