@@ -3,7 +3,8 @@
 Every question the planner asks about pairs (which pairs get collision rows, which overlap, how close the
 closest pair comes) is answered here. Small swarms are answered by one vectorized pass over all pairs; large
 ones by a k-d tree per time step (scipy.spatial.cKDTree), whose cost grows like N log N per step instead of
-N^2. Both give the same pairs, in the same order.
+N^2. Both give the same pairs, in the same order. Distances come from `lengths`, numpy's norm to the last digit,
+without its slow reduction over a 2- or 3-element axis.
 """
 
 from __future__ import annotations
