@@ -59,6 +59,9 @@ IPM_MAX_CONTROLS = 60  # a cold LP of agents with at most this many controls eac
 IPM_MIN_AGENTS = 50  # ... and at least this many agents goes to HiGHS's interior-point method with crossover, far
 #                      faster there than the dual simplex, which wins on long horizons' dense rows
 LP_MIN_TIME_S = 1e-3  # an LP begun at its cut-off still gets this long (HiGHS needs a positive time limit)
+# HiGHS notices its time limit between batches of simplex iterations and then finishes its answer: an LP is cut
+# this many of the last solve's iterations before its stop time (a 100-agent CWH LP ran 0.04 s past it).
+OVERRUN_ITERATIONS = 200
 COLUMNWISE, MINIMIZE = 1, 1  # HiGHS's codes for a column-wise matrix and for minimization
 # HiGHS's primal simplex for warm starts: a relinearized LP moves every row, so the last basis is neither primal nor
 # dual feasible, and the primal simplex repairs it in far less time than the dual (bench/results/lp_primal.json)
@@ -197,6 +200,7 @@ class FuelLP:
         self._basis: tuple | None = None  # statuses of the columns, terminal rows and half-space rows; their keys, sorted
         self.stop_at: float | None = None  # a `time.perf_counter()` reading: each solve is cut there (HiGHS's limit)
         self.iterations = 0  # simplex iterations of the last solve
+        self.iteration_s = 0.0  # seconds per simplex iteration of the last simplex solve
 
     def solve(self, states: np.ndarray, pairs: NearPairs, margin: float = HALF_SPACE_MARGIN
               ) -> tuple[np.ndarray | None, str]:
@@ -224,9 +228,13 @@ class FuelLP:
         if self._warm_start(h, keys):
             h.setOptionValue("simplex_strategy", PRIMAL_SIMPLEX)
         if self.stop_at is not None:
-            h.setOptionValue("time_limit", max(self.stop_at - time.perf_counter(), LP_MIN_TIME_S))
+            room = self.stop_at - time.perf_counter() - OVERRUN_ITERATIONS * self.iteration_s
+            h.setOptionValue("time_limit", max(room, LP_MIN_TIME_S))
+        t_run = time.perf_counter()
         h.run()
         status, self.iterations = h.getModelStatus(), int(h.getInfo().simplex_iteration_count)
+        if not cold_ipm:  # an interior-point solve counts only its crossover's simplex iterations
+            self.iteration_s = (time.perf_counter() - t_run) / max(self.iterations, 1)
         if status != _core.HighsModelStatus.kOptimal:
             self._basis = None
             return None, h.modelStatusToString(status)
