@@ -35,6 +35,7 @@ import numpy as np
 
 from planner.dynamics import discrete, horizon_maps
 from planner.metrics import FEASIBILITY_TOL, Metrics, dynamics_residual, evaluate, state_scale
+from planner.metrics import plan_rank as rank  # the order of plans by their exact metrics, best first
 from planner.scenario import Scenario
 
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parent / "models"  # package data: ships with the package
@@ -305,16 +306,6 @@ def choose_model(scenario: Scenario, model_dir: str | Path | None = None, name: 
 def find_model(scenario: Scenario, model_dir: str | Path | None = None, name: str | None = None):
     """The model that serves the scenario (`choose_model`), or None if none does."""
     return choose_model(scenario, model_dir, name)[0]
-
-
-def rank(metrics: Metrics) -> tuple[bool, float, float]:
-    """The order of plans by their exact metrics, best first: feasible before infeasible; among feasible plans
-    the least fuel (their violations are all within tolerance: noise); among infeasible ones the least largest
-    relative violation (dynamics, boundary, control, collision, obstacle, each relative as in
-    `planner.metrics`), then the least fuel."""
-    if metrics.feasible:
-        return (False, 0.0, metrics.fuel)
-    return (True, metrics.relative_violations.max(), metrics.fuel)
 
 
 def _worst(metrics: Metrics) -> str:

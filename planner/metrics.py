@@ -126,3 +126,13 @@ def evaluate(scenario: Scenario, states: np.ndarray, controls: np.ndarray, tol: 
         min_agent_distance=min_agent,
         min_obstacle_distance=min_obs,
     )
+
+
+def plan_rank(metrics: Metrics) -> tuple[bool, float, float]:
+    """The order of plans by their exact metrics, best first: feasible before infeasible; among feasible plans
+    the least fuel (their violations are all within tolerance: noise); among infeasible ones the least largest
+    relative violation (dynamics, boundary, control, collision, obstacle, each relative as above), then the
+    least fuel. The guesses and the refiner's choice of its plan both go by it."""
+    if metrics.feasible:
+        return (False, 0.0, metrics.fuel)
+    return (True, metrics.relative_violations.max(), metrics.fuel)

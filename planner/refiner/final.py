@@ -17,8 +17,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from planner.metrics import plan_rank
 from planner.refiner.polish import polish_plan
-from planner.refiner.result import Candidate, IterationRecord, plan_order
+from planner.refiner.result import Candidate, IterationRecord
 from planner.refiner.sequential import BLOCKS_ABOVE, improve_in_blocks
 from planner.refiner.state import RunState
 
@@ -29,7 +30,7 @@ LP_PER_FACTORIZATION = 3  # a run's first exact LP takes up to about this many o
 
 def best_candidate(candidates: list[Candidate]) -> Candidate:
     """The candidate to return: feasible with least fuel, else the least largest relative violation."""
-    return min(candidates, key=lambda c: plan_order(c.metrics))
+    return min(candidates, key=lambda c: plan_rank(c.metrics))
 
 
 def final_phase(state: RunState, z: np.ndarray, warm: bool) -> list[Candidate]:
@@ -166,9 +167,7 @@ def coarse_finish(state: RunState) -> list[Candidate]:
     without a fine SCP loop (`StartSettings.coarse_lp`): the coarse plan is exact on the fine grid but crosses
     pairs between its knots, which the first LP's half-spaces separate. Returns the candidates (the coarse plan
     first), empty when the rounds found no feasible plan."""
-    p = state.problem
-    start = state.offer(Candidate.of(p.scenario, *state.coarse_plan))
-    return polish_rounds(state, start)
+    return polish_rounds(state, state.offer(state.coarse_plan))
 
 
 def sequential_finish(state: RunState, plan: Candidate) -> list[Candidate]:

@@ -37,8 +37,8 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from planner.dynamics import discrete
-from planner.metrics import Metrics, evaluate, state_scale
-from planner.refiner.result import RefineResult, SolverStatus, plan_order
+from planner.metrics import Metrics, evaluate, plan_rank, state_scale
+from planner.refiner.result import RefineResult, SolverStatus
 from planner.refiner.settings import RefinerSettings
 from planner.refiner.state import FeasibleCallback, StopCheck
 from planner.scenario import Limits, Scenario
@@ -186,7 +186,7 @@ def _merged(
 def _better(before: RefineResult, after: RefineResult) -> RefineResult:
     """A group's result once it continued from its plan: the better plan of the two (a feasible one, then the
     lower fuel; with neither feasible, the smaller violation), with the counts, histories and times of both."""
-    best = min((after, before), key=lambda r: plan_order(r.metrics))
+    best = min((after, before), key=lambda r: plan_rank(r.metrics))
     return replace(
         best,
         iterations=before.iterations + after.iterations,

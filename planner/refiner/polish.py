@@ -70,6 +70,19 @@ PRIMAL_SIMPLEX = 4
 PlanCallback = Callable[[np.ndarray, np.ndarray, Metrics], None]  # (states, controls, metrics) of a plan found
 
 
+def highs_model(a: sp.csc_matrix, cost: np.ndarray, col_upper: np.ndarray, row_lower: np.ndarray,
+                row_upper: np.ndarray) -> _core._Highs:
+    """A silent HiGHS instance (HIGHS_OPTIONS) holding the LP: minimize cost . x subject to 0 <= x <= col_upper
+    and row_lower <= a x <= row_upper, a in CSC form."""
+    h = _core._Highs()
+    for option, value in HIGHS_OPTIONS.items():
+        h.setOptionValue(option, value)
+    n_cols = a.shape[1]
+    h.passModel(n_cols, a.shape[0], a.nnz, COLUMNWISE, MINIMIZE, 0.0, cost, np.zeros(n_cols), col_upper, row_lower,
+                row_upper, a.indptr.astype(np.int32), a.indices.astype(np.int32), a.data, np.zeros(n_cols, dtype=np.int32))
+    return h
+
+
 @dataclass(frozen=True)
 class NearPairs:
     """Pairs closer than a factor of their required distance at steps 0 < t < T: agents (K, 3) rows (i, j, t)
@@ -216,14 +229,9 @@ class FuelLP:
         a = sp.vstack([self.eq, m], format="csc")
         lower = np.concatenate([self.eq_rhs, rhs])
         upper = np.concatenate([self.eq_rhs, np.full(len(rhs), np.inf)])
-        h = _core._Highs()
-        for option, value in HIGHS_OPTIONS.items():
-            h.setOptionValue(option, value)
+        h = highs_model(a, np.ones(self.n_cols), np.ones(self.n_cols), lower, upper)
         cold_ipm = self._basis is None and not dense_rows(s) and s.n_agents >= IPM_MIN_AGENTS
         h.setOptionValue("solver", "ipm" if cold_ipm else "simplex")  # crossover (on by default) gives the basis
-        h.passModel(self.n_cols, a.shape[0], a.nnz, COLUMNWISE, MINIMIZE, 0.0, np.ones(self.n_cols),
-                    np.zeros(self.n_cols), np.ones(self.n_cols), lower, upper, a.indptr.astype(np.int32),
-                    a.indices.astype(np.int32), a.data, np.zeros(self.n_cols, dtype=np.int32))
         keys = _row_keys(s, pairs)
         if self._warm_start(h, keys):
             h.setOptionValue("simplex_strategy", PRIMAL_SIMPLEX)

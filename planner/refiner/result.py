@@ -19,12 +19,6 @@ class SolverStatus(StrEnum):
     ERROR = "error"
 
 
-def plan_order(metrics: Metrics) -> tuple[bool, float]:
-    """The refiner's order of plans by their metrics, best first: feasible before infeasible; feasible plans by
-    fuel, infeasible ones by their largest relative violation."""
-    return not metrics.feasible, metrics.fuel if metrics.feasible else metrics.relative_violations.max()
-
-
 @dataclass
 class IterationRecord:
     """One QP solve (or the coarse stage, iteration 0) of a run."""

@@ -32,7 +32,7 @@ from planner.dynamics import horizon_maps
 from planner.metrics import Metrics, evaluate, state_scale
 from planner.proximity import lengths, near_pairs
 from planner.refiner.pattern import HEAD_ON, offset_normals
-from planner.refiner.polish import COLUMNWISE, HIGHS_OPTIONS, LP_MIN_TIME_S, MINIMIZE
+from planner.refiner.polish import LP_MIN_TIME_S, highs_model
 from planner.refiner.state import StopCheck
 from planner.scenario import Scenario
 
@@ -172,12 +172,7 @@ class _Swarm:
         upper_col = np.concatenate([np.ones(n_w), np.full(n_rows, np.inf)])
         lower = np.concatenate([rhs, eq_rhs])
         upper = np.concatenate([np.full(n_rows, np.inf), eq_rhs])
-        h = _core._Highs()
-        for option, value in HIGHS_OPTIONS.items():
-            h.setOptionValue(option, value)
-        h.passModel(n_cols, a.shape[0], a.nnz, COLUMNWISE, MINIMIZE, 0.0, cost, np.zeros(n_cols), upper_col, lower,
-                    upper, a.indptr.astype(np.int32), a.indices.astype(np.int32), a.data,
-                    np.zeros(n_cols, dtype=np.int32))
+        h = highs_model(a, cost, upper_col, lower, upper)
         if self.deadline is not None:
             h.setOptionValue("time_limit", max(self.deadline - time.perf_counter(), LP_MIN_TIME_S))
         h.run()

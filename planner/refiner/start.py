@@ -22,10 +22,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from planner.guesses import controls_from_states, interpolation, min_energy
+from planner.metrics import plan_rank
 from planner.refiner.finish import rollout
 from planner.refiner.pattern import Pattern
 from planner.refiner.problem import Problem
-from planner.refiner.result import Candidate, IterationRecord, RefineResult, plan_order
+from planner.refiner.result import Candidate, IterationRecord, RefineResult
 from planner.refiner.sequential import sequential_plan
 from planner.refiner.settings import RefinerSettings
 from planner.refiner.state import RunState
@@ -81,7 +82,7 @@ def check_start(state: RunState, z: np.ndarray) -> StartCheck:
         clear = plan
     # An uncertified vertex can cost more than the start itself: the final phase starts from the better one.
     if state.problem.settings.start.clear_start_final and (plan := state.candidate(z)).feasible and (
-            clear is None or plan_order(plan.metrics) < plan_order(clear.metrics)):
+            clear is None or plan_rank(plan.metrics) < plan_rank(clear.metrics)):
         clear = plan
     return StartCheck(clear=clear)
 
@@ -132,9 +133,9 @@ def first_iterate(state: RunState, z: np.ndarray, states: np.ndarray | None, ref
                                              f"coarse start from {origin}: T={coarse.controls.shape[1]}, "
                                              f"{coarse.iterations} iterations, {coarse.status.value}"))
         plan = rollout(state.problem.scenario, u, state.problem.maps)  # exact on the fine grid
-        state.coarse_plan = plan
+        state.coarse_plan = Candidate.of(state.problem.scenario, *plan)
         if state.watched:
-            state.offer(Candidate.of(state.problem.scenario, *plan))
+            state.offer(state.coarse_plan)
         return state.problem.to_z(*plan)
     if states is not None or state.past_deadline():
         return z  # a warm start is a better point than the collision-free optimum; past the deadline, no solve

@@ -57,7 +57,7 @@ class RunState:
     candidate_s: float = 0.0  # how long finishing the last candidate took
     unsettled: bool = False  # the exact LP rounds ran out with the fuel still falling: not yet a local optimum
     unpolished: bool = False  # too many agents for the LP rounds over all of them: the plan of the block sweeps
-    coarse_plan: tuple[np.ndarray, np.ndarray] | None = None  # the coarse stage's plan on the fine grid (states, controls)
+    coarse_plan: Candidate | None = None  # the coarse stage's plan on the fine grid, scored
 
     @classmethod
     def begin(cls, problem: Problem, t_start: float, should_stop: StopCheck | None = None,

@@ -27,7 +27,7 @@ from planner.dynamics import HorizonMaps, horizon_maps
 from planner.metrics import obstacle_distances, state_scale
 from planner.proximity import min_pair_distance
 from planner.refiner.finish import rollout
-from planner.refiner.polish import COLUMNWISE, HIGHS_OPTIONS, MINIMIZE
+from planner.refiner.polish import highs_model
 from planner.refiner.settings import RefinerSettings, VertexSettings
 from planner.scenario import Scenario
 
@@ -210,14 +210,8 @@ class VertexSearch:
         s = self.scenario
         a = np.hstack([e, -e]) * s.u_max  # columns w+ and w- in [0, 1]: u = u_max (w+ - w-)
         n_cols = a.shape[1]
-        h = _core._Highs()
-        for option, value in HIGHS_OPTIONS.items():
-            h.setOptionValue(option, value)
+        h = highs_model(sp.csc_matrix(a), np.ones(n_cols), np.ones(n_cols), rhs, rhs)
         h.setOptionValue("solver", "simplex")
-        csc = sp.csc_matrix(a)
-        h.passModel(n_cols, a.shape[0], csc.nnz, COLUMNWISE, MINIMIZE, 0.0, np.ones(n_cols), np.zeros(n_cols),
-                    np.ones(n_cols), rhs, rhs, csc.indptr.astype(np.int32), csc.indices.astype(np.int32), csc.data,
-                    np.zeros(n_cols, dtype=np.int32))
         h.run()
         if h.getModelStatus() != _core.HighsModelStatus.kOptimal:
             return None, False, None
